@@ -1,0 +1,1 @@
+"""Offline batch jobs: the demo and the library builder."""

@@ -1,0 +1,1 @@
+"""HTTP service over a trajectory library (to be built; see the service issue)."""

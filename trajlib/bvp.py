@@ -1,0 +1,587 @@
+"""The minimum-jerk two-point BVP of the paper (Sec. III-B), made well-posed.
+
+State per flat output: [y, ẏ, ÿ]; input: the jerk w. With the cost
+
+    J = ∫₀ᵀ (wᵀ W w + ρ_u·e(y) + ρ_t) dt,
+
+the Hamiltonian H = wᵀWw + ρ_u e + ρ_t + Pᵀ(Ay + Bw) gives w = −W⁻¹BᵀP/2 and
+Ṗ = −AᵀP − ρ_u ∇_y e. Stance is the 12-ODE problem (16 with the attitude terms), solved
+in normalised time s = t/T; with a free final time, T is an unknown parameter and
+H(T) = 0 closes the system. Flight at a fixed time is the 6-ODE problem for γ alone,
+which is linear-quadratic: :mod:`trajlib.flight` gives its exact closed form, and
+:func:`solve_flight_bvp` here is that closed form's test.
+
+Corrections of the paper (docs/conventions.md): with ρ_u = 0 the free-time problem has
+no finite optimum (J*(T) falls for ever), so a free T needs ρ_t > 0; the default ρ_t is
+−dJ*/dT of the nominal stance at T_nom.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+from functools import lru_cache
+
+import numpy as np
+from scipy.integrate import solve_bvp, solve_ivp
+from scipy.optimize import brentq
+
+from .boundary import StanceBoundary, nominal_touchdown, stance_boundary
+from .errors import IllPosedProblemError, ParameterError, SolveTimeout
+from .flatness import effort, effort_gradient, effort_hessian, stance_inputs, u2_gradient, u2_hessian
+from .params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
+from .quintic import quintic_coefficients, quintic_costates, quintic_eval, quintic_jerk_cost
+from .trajectory import SampledBackend, SplineBackend, Trajectory, integrate_attitude
+
+__all__ = [
+    "SolveStatus",
+    "SolverOptions",
+    "AttitudeTarget",
+    "StanceProblem",
+    "StanceSolution",
+    "solve_stance",
+    "closed_form_stance",
+    "optimal_free_time",
+    "default_rho_t",
+    "passive_stance_time",
+    "T_WINDOW",
+]
+
+T_WINDOW = (0.3, 2.0)  # admissible free stance time, as multiples of T_nom
+CLOSED_FORM_NODES = 21  # nodes used to tabulate ψ for closed-form trajectories
+_INITIAL_MESH = 9  # nodes of the closed-form initial guess
+_CONTINUATION_STEPS = (0.0, 0.1, 1.0)  # fractions of ρ_u tried when a direct solve fails
+
+
+class SolveStatus(IntEnum):
+    """Outcome of a solve. 0–3 are ``solve_bvp``'s own statuses."""
+
+    CONVERGED = 0
+    MAX_NODES = 1
+    SINGULAR_JACOBIAN = 2
+    BC_TOLERANCE = 3
+    TIMEOUT = 10
+    OUTSIDE_WINDOW = 11
+    NONFINITE = 12
+    ERROR = 13
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Numerical options of the BVP solve.
+
+    Attributes
+    ----------
+    tol : float
+        solve_bvp's relative collocation-residual tolerance (also its BC tolerance).
+    max_nodes : int
+        Mesh-size limit; exceeding it is a failure (status MAX_NODES).
+    time_limit : float
+        Wall-clock limit, s, checked inside the solver's callbacks (works in any thread).
+    """
+
+    tol: float = 1e-6
+    max_nodes: int = 2000
+    time_limit: float = 10.0  # s
+
+    def __post_init__(self) -> None:
+        tol = check_positive("options.tol", self.tol)
+        if tol >= 1:
+            raise ParameterError("options.tol", self.tol, "must be < 1")
+        object.__setattr__(self, "tol", tol)
+        if int(self.max_nodes) < 10:
+            raise ParameterError("options.max_nodes", self.max_nodes, "must be >= 10")
+        object.__setattr__(self, "time_limit", check_positive("options.time_limit", self.time_limit))
+
+
+@dataclass(frozen=True)
+class AttitudeTarget:
+    """Terminal body-attitude conditions of the augmented stance problem.
+
+    Attributes
+    ----------
+    psi_T : float
+        Body angle at liftoff relative to its touchdown value, rad.
+    dpsi_T : float
+        Body rate at liftoff, rad/s.
+    """
+
+    psi_T: float = 0.0  # rad
+    dpsi_T: float = 0.0  # rad/s
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "psi_T", check_finite("attitude.psi_T", self.psi_T))
+        object.__setattr__(self, "dpsi_T", check_finite("attitude.dpsi_T", self.dpsi_T))
+
+
+@dataclass(frozen=True)
+class StanceProblem:
+    """One stance optimal-control problem.
+
+    Attributes
+    ----------
+    boundary : StanceBoundary
+        Flat states at touchdown and liftoff.
+    params : HopperParams
+    cost : StanceCost
+    T : float or None
+        Fixed duration, s; ``None`` for a free final time.
+    attitude : AttitudeTarget or None
+        Add ψ, ψ̇ as states with these terminal conditions.
+    dpsi0 : float
+        Body rate at touchdown, rad/s (ψ is reported relative to touchdown).
+    """
+
+    boundary: StanceBoundary
+    params: HopperParams = field(default_factory=HopperParams)
+    cost: StanceCost = field(default_factory=StanceCost)
+    T: float | None = None
+    attitude: AttitudeTarget | None = None
+    dpsi0: float = 0.0  # rad/s
+
+    def __post_init__(self) -> None:
+        if self.T is not None:
+            object.__setattr__(self, "T", check_positive("T", self.T))
+        object.__setattr__(self, "dpsi0", check_finite("dpsi0", self.dpsi0))
+        for name in ("start", "end"):
+            l = getattr(self.boundary, name)[0]
+            if not 0 < l <= self.params.l0 * (1 + 1e-12):
+                raise ParameterError(f"boundary.{name}[l]", l, f"must lie in (0, l0 = {self.params.l0}] m")
+        if self.free_time and self.cost.rho_u == 0 and self.cost.rho_t == 0:
+            raise IllPosedProblemError(
+                "cost.rho_t",
+                self.cost.rho_t,
+                "must be > 0 for a free final time with rho_u = 0 (J*(T) falls for ever, "
+                "so there is no finite optimum); give a time cost or a fixed T",
+            )
+
+    @property
+    def free_time(self) -> bool:
+        return self.T is None
+
+    @property
+    def weights(self) -> np.ndarray:
+        return np.array(self.cost.jerk_weights(self.params))
+
+    @property
+    def rho_t(self) -> float:
+        """The time cost in force, m²/s⁶ (the default when ``cost.rho_t`` is None)."""
+        if not self.free_time:
+            return 0.0
+        if self.cost.rho_t is None:
+            return default_rho_t(self.params, replace(self.cost, rho_u=0.0, rho_t=0.0))
+        return self.cost.rho_t
+
+
+@dataclass
+class StanceSolution:
+    """Result of :func:`solve_stance`. Non-convergence is data, never an exception.
+
+    Attributes
+    ----------
+    status : SolveStatus
+    message : str
+    max_residual : float
+        Largest relative collocation residual (solve_bvp's ``rms_residuals``).
+    bc_residual : float
+        Largest absolute boundary-condition residual.
+    cost : float
+        J in m²/s⁵ (integral of the running cost), NaN if not converged.
+    duration : float
+        T, s.
+    iterations : int
+        Newton iterations of the last solve_bvp call.
+    branch : str
+        Which local optimum: ``"fixed"``, ``"primary"`` (T inside the window) or
+        ``"outside-window"``.
+    n_nodes : int
+    solve_time : float
+        Wall-clock time, s.
+    trajectory : Trajectory or None
+        ``None`` unless converged.
+    """
+
+    status: SolveStatus
+    message: str
+    max_residual: float = math.nan
+    bc_residual: float = math.nan
+    cost: float = math.nan
+    duration: float = math.nan
+    iterations: int = 0
+    branch: str = ""
+    n_nodes: int = 0
+    solve_time: float = 0.0
+    trajectory: Trajectory | None = None
+    mesh: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def success(self) -> bool:
+        return self.status == SolveStatus.CONVERGED
+
+
+# --- the Hamiltonian system -----------------------------------------------------------
+
+
+class _Stance:
+    """Right-hand side, boundary conditions and their Jacobians for solve_bvp."""
+
+    def __init__(self, problem: StanceProblem, deadline: float):
+        self.pr = problem
+        self.p = problem.params
+        self.W = problem.weights
+        self.winv = 1.0 / self.W
+        self.rho_u = problem.cost.rho_u
+        self.rho_t = problem.rho_t
+        self.att = problem.attitude is not None
+        self.n = 16 if self.att else 12
+        self.kappa = self.p.m / self.p.I_b
+        self.deadline = deadline
+
+    def _check_clock(self):
+        if time.perf_counter() > self.deadline:
+            raise SolveTimeout("stance solve exceeded its time limit")
+
+    def T(self, p):
+        return p[0] if self.pr.free_time else self.pr.T
+
+    def physical_rhs(self, Z):
+        y, P = Z[:6], Z[6:12]
+        w = -0.5 * self.winv[:, None] * P[4:6]
+        dP = np.concatenate([np.zeros_like(P[0:2]), -P[0:2], -P[2:4]])
+        if self.rho_u:
+            dP = dP - self.rho_u * effort_gradient(y, self.p)
+        parts = [y[2:4], y[4:6], w, dP]
+        if self.att:
+            _, u2 = stance_inputs(y, self.p)
+            parts[3] = dP + self.kappa * Z[15] * u2_gradient(y, self.p)
+            parts += [Z[13:14], -self.kappa * u2[None], np.zeros_like(Z[14:15]), -Z[14:15]]
+        return np.concatenate(parts)
+
+    def fun(self, s, Z, p=None):
+        self._check_clock()
+        return self.T(p) * self.physical_rhs(Z)
+
+    def fun_jac(self, s, Z, p=None):
+        self._check_clock()
+        m = Z.shape[1]
+        J = np.zeros((self.n, self.n, m))
+        i2 = np.arange(2)
+        J[i2, 2 + i2] = 1.0
+        J[2 + i2, 4 + i2] = 1.0
+        J[4 + i2, 10 + i2] = -0.5 * self.winv[:, None]
+        J[8 + i2, 6 + i2] = -1.0
+        J[10 + i2, 8 + i2] = -1.0
+        y = Z[:6]
+        if self.rho_u:
+            J[6:12, 0:6] -= self.rho_u * effort_hessian(y, self.p)
+        if self.att:
+            g2 = u2_gradient(y, self.p)
+            J[6:12, 0:6] += self.kappa * Z[15] * u2_hessian(y, self.p)
+            J[6:12, 15] = self.kappa * g2
+            J[12, 13] = 1.0
+            J[13, 0:6] = -self.kappa * g2
+            J[15, 14] = -1.0
+        T = self.T(p)
+        if self.pr.free_time:
+            return T * J, self.physical_rhs(Z)[:, None, :]
+        return T * J
+
+    def hamiltonian(self, Z):
+        y, P = Z[:6], Z[6:12]
+        H = (
+            -0.25 * np.sum(self.winv * P[4:6] ** 2)
+            + self.rho_t
+            + P[0:2] @ y[2:4]
+            + P[2:4] @ y[4:6]
+        )
+        if self.rho_u:
+            H = H + self.rho_u * effort(y, self.p)
+        if self.att:
+            _, u2 = stance_inputs(y, self.p)
+            H = H + Z[14] * Z[13] - self.kappa * Z[15] * u2
+        return H
+
+    def hamiltonian_grad(self, Z):
+        y, P = Z[:6], Z[6:12]
+        g = np.zeros(self.n)
+        g[2:4] += P[0:2]
+        g[4:6] += P[2:4]
+        if self.rho_u:
+            g[0:6] += self.rho_u * effort_gradient(y, self.p)
+        g[6:8] = y[2:4]
+        g[8:10] = y[4:6]
+        g[10:12] = -0.5 * self.winv * P[4:6]
+        if self.att:
+            _, u2 = stance_inputs(y, self.p)
+            g[0:6] -= self.kappa * Z[15] * u2_gradient(y, self.p)
+            g[13] = Z[14]
+            g[14] = Z[13]
+            g[15] = -self.kappa * u2
+        return g
+
+    def bc(self, Za, Zb, p=None):
+        b = self.pr.boundary
+        res = [Za[:6] - b.start, Zb[:6] - b.end]
+        if self.att:
+            a = self.pr.attitude
+            res.append([Za[12], Za[13] - self.pr.dpsi0, Zb[12] - a.psi_T, Zb[13] - a.dpsi_T])
+        if self.pr.free_time:
+            res.append([self.hamiltonian(Zb)])
+        return np.concatenate(res)
+
+    def bc_jac(self, Za, Zb, p=None):
+        n, k = self.n, int(self.pr.free_time)
+        Ja = np.zeros((n + k, n))
+        Jb = np.zeros((n + k, n))
+        Ja[0:6, 0:6] = np.eye(6)
+        Jb[6:12, 0:6] = np.eye(6)
+        if self.att:
+            Ja[12, 12] = Ja[13, 13] = 1.0
+            Jb[14, 12] = Jb[15, 13] = 1.0
+        if k:
+            Jb[n] = self.hamiltonian_grad(Zb)
+            return Ja, Jb, np.zeros((n + k, 1))
+        return Ja, Jb
+
+
+# --- closed form, defaults and guesses ------------------------------------------------
+
+
+def _quintic_coefs(boundary: StanceBoundary, T: float) -> np.ndarray:
+    """Coefficients (6, 2) of the min-jerk quintic of [l, γ]."""
+    start = boundary.start.reshape(3, 2)
+    end = boundary.end.reshape(3, 2)
+    return quintic_coefficients(start, end, T)
+
+
+def min_jerk_cost(boundary: StanceBoundary, T, weights) -> np.ndarray:
+    """J*(T) = Σ W_i ∫ y⃛_i² dt of the closed form (ρ_u = 0), m²/s⁵; vectorised over T."""
+    T = np.asarray(T, dtype=float)
+    c = _quintic_coefs(boundary, T[..., None] if T.ndim else T)
+    per = quintic_jerk_cost(c, T[..., None] if T.ndim else T)
+    return per @ np.asarray(weights)
+
+
+def optimal_free_time(boundary: StanceBoundary, rho_t: float, weights, bracket=(1e-3, 50.0)) -> float:
+    """T* of the pure min-jerk free-time problem: −dJ*/dT = ρ_t, s.
+
+    J*(T) is a sum of negative powers of T for fixed boundary states, so −dJ*/dT falls
+    monotonically through ρ_t once; found by Brent's method on the analytic J*.
+    """
+    rho_t = check_positive("rho_t", rho_t)
+
+    def excess(T):
+        h = 1e-6 * T
+        return -(min_jerk_cost(boundary, T + h, weights) - min_jerk_cost(boundary, T - h, weights)) / (2 * h) - rho_t
+
+    return float(brentq(excess, *bracket, xtol=1e-14, rtol=1e-12))
+
+
+def passive_stance_time(boundary: StanceBoundary, params: HopperParams) -> float:
+    """Duration of an unactuated stance (spring and damper only) from the touchdown state, s.
+
+    Integrates the stance EOM with F = k(l0 − l) − c l̇ and τ = 0 until the leg is back at
+    l0. Used as the seed of the free-time solve. Falls back to π√(m/k) if the leg never
+    re-extends within 5 half-periods.
+    """
+    from .dynamics import stance_rhs  # local: dynamics imports nothing from here
+
+    y0 = boundary.start[:4]
+    T_half = params.stance_half_period
+
+    def leg_back(t, x):
+        return x[0] - params.l0 if t > 1e-6 else -1.0
+
+    leg_back.terminal, leg_back.direction = True, 1
+
+    sol = solve_ivp(
+        lambda t, x: stance_rhs(x, np.zeros(2), params),
+        (0.0, 5 * T_half),
+        y0,
+        events=leg_back,
+        rtol=1e-9,
+        atol=1e-12,
+    )
+    if sol.t_events[0].size:
+        return float(sol.t_events[0][0])
+    return T_half
+
+
+@lru_cache(maxsize=64)
+def _nominal(params: HopperParams, gait: GaitTarget) -> tuple[StanceBoundary, float]:
+    b = stance_boundary(nominal_touchdown(params, gait), params, gait)
+    return b, passive_stance_time(b, params)
+
+
+def default_rho_t(params: HopperParams, cost: StanceCost | None = None, gait: GaitTarget | None = None) -> float:
+    """Default time cost ρ_t = −dJ*/dT of the nominal min-jerk stance at T_nom, m²/s⁶.
+
+    T_nom is the passive-spring stance time of the nominal hop (0.260 s at the defaults),
+    so a pure min-jerk free-time solve of the nominal hop lands on T* = T_nom. About 4e5
+    at the defaults.
+    """
+    cost = cost or StanceCost()
+    b, T_nom = _nominal(params, gait or GaitTarget())
+    W = cost.jerk_weights(params)
+    h = 1e-6 * T_nom
+    return float(-(min_jerk_cost(b, T_nom + h, W) - min_jerk_cost(b, T_nom - h, W)) / (2 * h))
+
+
+def nominal_stance_time(params: HopperParams, gait: GaitTarget | None = None) -> float:
+    """T_nom, the passive stance time of the nominal hop, s."""
+    return _nominal(params, gait or GaitTarget())[1]
+
+
+def closed_form_stance(boundary: StanceBoundary, T: float, params: HopperParams, dpsi0: float = 0.0, psi0: float = 0.0) -> Trajectory:
+    """The exact ρ_u = 0, fixed-T stance optimum as a :class:`Trajectory`.
+
+    The flat outputs are exact (a quintic Hermite reproduces a quintic); ψ is tabulated
+    on :data:`CLOSED_FORM_NODES` nodes by Gauss–Legendre double integration.
+    """
+    T = check_positive("T", T)
+    coef = _quintic_coefs(boundary, T)
+    s = np.linspace(0.0, 1.0, CLOSED_FORM_NODES)
+    flat_s = quintic_eval(coef[..., None], s, order=3).transpose(1, 0, 2)  # (2, 4, n)
+
+    def flat(x):
+        return quintic_eval(coef[..., None], np.atleast_1d(x), order=3).transpose(1, 0, 2)
+
+    psi = integrate_attitude(flat, s, T, "stance", params, dpsi0)
+    return Trajectory(SampledBackend(s, flat_s[:, :3], psi), T, params, "stance", psi0)
+
+
+def _closed_form_guess(problem: StanceProblem, T: float):
+    """Mesh, states and costates of the closed-form quintic at duration T."""
+    coef = _quintic_coefs(problem.boundary, T)
+    s = np.linspace(0.0, 1.0, _INITIAL_MESH)
+    d = quintic_eval(coef[..., None], s, order=3)  # (4, 2, n) s-derivatives
+    y = (d[:3] / T ** np.arange(3)[:, None, None]).reshape(6, -1)
+    P = np.concatenate([quintic_costates(coef[:, i, None], T, problem.weights[i])(s)[None] for i in range(2)])
+    P = P.transpose(1, 0, 2).reshape(6, -1)  # [P_pos(l,γ), P_vel(l,γ), P_acc(l,γ)]
+    Z = np.concatenate([y, P])
+    if problem.attitude is not None:
+        flat = lambda x: quintic_eval(coef[..., None], np.atleast_1d(x), order=3).transpose(1, 0, 2)  # noqa: E731
+        psi = integrate_attitude(flat, s, T, "stance", problem.params, problem.dpsi0)
+        Z = np.concatenate([Z, psi[0:1], psi[1:2] / T, np.zeros((2, s.size))])
+    return s, Z
+
+
+# --- the solve ------------------------------------------------------------------------
+
+
+def _cost_integral(sys: _Stance, sol, T: float) -> float:
+    x = sol.x
+    h = np.diff(x)
+    from .trajectory import _GL_W, _GL_X  # the same quadrature as the attitude integral
+
+    sig = (x[:-1, None] + h[:, None] * _GL_X[None, :]).ravel()
+    Z = sol.sol(sig)
+    P_acc = Z[10:12]
+    L = 0.25 * np.sum(sys.winv[:, None] * P_acc**2, axis=0) + sys.rho_t
+    if sys.rho_u:
+        L = L + sys.rho_u * effort(Z[:6], sys.p)
+    return float(T * np.sum(h * (L.reshape(h.size, -1) @ _GL_W)))
+
+
+def _run(problem: StanceProblem, options: SolverOptions, guess, deadline: float):
+    sys = _Stance(problem, deadline)
+    s, Z, p = guess
+    kw = dict(fun_jac=sys.fun_jac, bc_jac=sys.bc_jac, tol=options.tol, bc_tol=options.tol, max_nodes=int(options.max_nodes))
+    if problem.free_time:
+        return sys, solve_bvp(sys.fun, sys.bc, s, Z, p=np.atleast_1d(p), **kw)
+    return sys, solve_bvp(sys.fun, sys.bc, s, Z, **kw)
+
+
+def _adapt_guess(guess, problem: StanceProblem):
+    """Project a warm start (mesh, states, T) onto this problem's state count."""
+    s, Z, p = guess
+    n = 16 if problem.attitude is not None else 12
+    if Z.shape[0] > n:
+        Z = Z[:n]
+    elif Z.shape[0] < n:
+        Z = np.concatenate([Z, np.zeros((n - Z.shape[0], Z.shape[1]))])
+    return s, Z, p
+
+
+def solve_stance(
+    problem: StanceProblem,
+    options: SolverOptions | None = None,
+    warm_start: StanceSolution | None = None,
+) -> StanceSolution:
+    """Solve one stance BVP with ``scipy.integrate.solve_bvp`` and analytic Jacobians.
+
+    The initial guess is, in order of preference: ``warm_start``'s converged mesh; the
+    exact ρ_u = 0 optimum (closed-form quintic at the fixed T, or at the analytic free-time
+    T* for ρ_t); for ρ_u > 0 a continuation from it in ρ_u if a direct solve fails.
+
+    Parameters
+    ----------
+    problem : StanceProblem
+    options : SolverOptions, optional
+    warm_start : StanceSolution, optional
+        A converged solution of a neighbouring problem.
+
+    Returns
+    -------
+    StanceSolution
+        Always returned; check ``success``. Exceptions inside the solve (including the
+        time limit) become a failed status with the message.
+    """
+    options = options or SolverOptions()
+    t0 = time.perf_counter()
+    deadline = t0 + options.time_limit
+    p = problem.params
+    T_nom = nominal_stance_time(p)
+    window = (T_WINDOW[0] * T_nom, T_WINDOW[1] * T_nom)
+    try:
+        if warm_start is not None and warm_start.mesh is not None:
+            guesses = [_adapt_guess(warm_start.mesh, problem)]
+        else:
+            if problem.free_time:
+                T_seed = optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
+            else:
+                T_seed = problem.T
+            s, Z = _closed_form_guess(problem, T_seed)
+            guesses = [(s, Z, T_seed)]
+        sys, sol = _run(problem, options, guesses[0], deadline)
+        iters = sol.niter
+        if sol.status != 0 and problem.cost.rho_u > 0:
+            # Continuation in ρ_u from the exact ρ_u = 0 optimum.
+            guess = guesses[-1]
+            for frac in _CONTINUATION_STEPS[1:]:
+                sub = replace(problem, cost=replace(problem.cost, rho_u=frac * problem.cost.rho_u, rho_t=problem.rho_t if problem.free_time else problem.cost.rho_t))
+                sys, sol = _run(sub, options, guess, deadline)
+                iters += sol.niter
+                if sol.status != 0:
+                    break
+                guess = (sol.x, sol.y, sol.p[0] if problem.free_time else None)
+    except SolveTimeout as exc:
+        return StanceSolution(SolveStatus.TIMEOUT, str(exc), solve_time=time.perf_counter() - t0)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError) as exc:
+        return StanceSolution(SolveStatus.ERROR, f"{type(exc).__name__}: {exc}", solve_time=time.perf_counter() - t0)
+
+    T = float(sol.p[0]) if problem.free_time else float(problem.T)
+    out = StanceSolution(
+        status=SolveStatus(sol.status),
+        message=sol.message,
+        max_residual=float(np.max(sol.rms_residuals)) if sol.rms_residuals.size else math.nan,
+        bc_residual=float(np.max(np.abs(sys.bc(sol.y[:, 0], sol.y[:, -1], sol.p)))),
+        duration=T,
+        iterations=int(iters),
+        branch="fixed" if not problem.free_time else ("primary" if window[0] <= T <= window[1] else "outside-window"),
+        n_nodes=int(sol.x.size),
+    )
+    if out.status == SolveStatus.CONVERGED and not np.all(np.isfinite(sol.y)):
+        out.status, out.message = SolveStatus.NONFINITE, "solution contains non-finite values"
+    if out.status == SolveStatus.CONVERGED and out.branch == "outside-window":
+        out.status = SolveStatus.OUTSIDE_WINDOW
+        out.message = f"free time T = {T:.4g} s converged outside the window [{window[0]:.3g}, {window[1]:.3g}] s"
+    if out.status == SolveStatus.CONVERGED:
+        out.cost = _cost_integral(sys, sol, T)
+        backend = SplineBackend(sol.sol, T, problem.weights, sol.x, problem.attitude is not None, "stance", p, problem.dpsi0)
+        out.trajectory = Trajectory(backend, T, p, "stance")
+        out.mesh = (sol.x, sol.y, T if problem.free_time else None)
+    out.solve_time = time.perf_counter() - t0
+    return out
