@@ -4,7 +4,14 @@ Based on Slade, Powell & Howland, "Optimal control of a single leg hopper by Lio
 system reduction", with the corrections listed in docs/conventions.md.
 """
 
-from .boundary import CONVENTIONS, StanceBoundary, TouchdownState, flat_state_at_contact, nominal_touchdown, stance_boundary
+from .boundary import (
+    CONVENTIONS,
+    StanceBoundary,
+    TouchdownState,
+    flat_state_at_contact,
+    nominal_touchdown,
+    stance_boundary,
+)
 from .bvp import (
     T_WINDOW,
     AttitudeTarget,
@@ -22,13 +29,41 @@ from .bvp import (
 )
 from .coords import cartesian_to_polar, polar_to_cartesian
 from .dynamics import flight_rhs, passive_leg_force, stance_rhs
-from .errors import ConventionError, ExtrapolationError, IllPosedProblemError, ParameterError, SolveTimeout, TrajlibError
-from .flatness import actuator_force, effort, effort_gradient, ground_reaction, phase_inputs, stance_accelerations, stance_inputs
+from .errors import (
+    ConventionError,
+    ExtrapolationError,
+    IllPosedProblemError,
+    ParameterError,
+    SolveTimeout,
+    TrajlibError,
+)
+from .flatness import (
+    actuator_force,
+    effort,
+    effort_gradient,
+    ground_reaction,
+    phase_inputs,
+    stance_accelerations,
+    stance_inputs,
+)
 from .flight import FlightPlan, LiftoffState, plan_flight, solve_flight_bvp
 from .params import GaitTarget, HopperParams, StanceCost
-from .placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time, foot_placement, touchdown_angle
+from .placement import (
+    FOOT_PLACEMENT_GAIN,
+    apex_vertical_speed,
+    flight_time,
+    foot_placement,
+    touchdown_angle,
+)
 from .quintic import quintic_coefficients, quintic_eval, quintic_jerk_cost
-from .trajectory import CHANNEL_UNITS, CHANNELS, DEFAULT_SAMPLES, SampledBackend, SplineBackend, Trajectory
+from .trajectory import (
+    CHANNEL_UNITS,
+    CHANNELS,
+    DEFAULT_SAMPLES,
+    SampledBackend,
+    SplineBackend,
+    Trajectory,
+)
 
 __version__ = "0.1.0"
 

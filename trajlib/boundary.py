@@ -82,9 +82,7 @@ class StanceBoundary:
         for name in ("start", "end"):
             v = np.asarray(getattr(self, name), dtype=float)
             if v.shape != (6,):
-                raise ParameterError(
-                    f"boundary.{name}", v.shape, "is expected to have shape (6,)"
-                )
+                raise ParameterError(f"boundary.{name}", v.shape, "is expected to have shape (6,)")
             if not np.all(np.isfinite(v)):
                 raise ParameterError(f"boundary.{name}", v, "must be finite")
             v.setflags(write=False)
@@ -146,9 +144,7 @@ def stance_boundary(
     return StanceBoundary(start, end, convention)
 
 
-def nominal_touchdown(
-    params: HopperParams, gait: GaitTarget | None = None
-) -> TouchdownState:
+def nominal_touchdown(params: HopperParams, gait: GaitTarget | None = None) -> TouchdownState:
     """Touchdown state of the steady gait: speed ẋ_d, apex h_d, foot at ẋ_d·T_s/2.
 
     T_s is the spring half-period π√(m/k). At the defaults: γ = 0.089 rad,

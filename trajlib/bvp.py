@@ -29,11 +29,19 @@ from scipy.integrate import solve_bvp, solve_ivp
 from scipy.optimize import brentq
 
 from .boundary import StanceBoundary, nominal_touchdown, stance_boundary
+from .collocation import DEGREES, ChebyshevInterpolant, cgl_nodes, solve_collocation
 from .errors import IllPosedProblemError, ParameterError, SolveTimeout
-from .flatness import effort, effort_gradient, effort_hessian, stance_inputs, u2_gradient, u2_hessian
+from .flatness import (
+    effort,
+    effort_gradient,
+    effort_hessian,
+    stance_inputs,
+    u2_gradient,
+    u2_hessian,
+)
 from .params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
 from .quintic import quintic_coefficients, quintic_costates, quintic_eval, quintic_jerk_cost
-from .trajectory import SampledBackend, SplineBackend, Trajectory, integrate_attitude
+from .trajectory import _GL_W, _GL_X, SampledBackend, SplineBackend, Trajectory, integrate_attitude
 
 __all__ = [
     "SolveStatus",
@@ -49,6 +57,7 @@ __all__ = [
     "T_WINDOW",
 ]
 
+SOLVER_METHODS = ("collocation", "solve_bvp")
 T_WINDOW = (0.3, 2.0)  # admissible free stance time, as multiples of T_nom
 CLOSED_FORM_NODES = 21  # nodes used to tabulate ψ for closed-form trajectories
 _INITIAL_MESH = 9  # nodes of the closed-form initial guess
@@ -80,11 +89,14 @@ class SolverOptions:
         Mesh-size limit; exceeding it is a failure (status MAX_NODES).
     time_limit : float
         Wall-clock limit, s, checked inside the solver's callbacks (works in any thread).
+    method : {"collocation", "solve_bvp"}
+        Chebyshev collocation with Newton (fast, default) or scipy's solve_bvp (reference).
     """
 
     tol: float = 1e-6
     max_nodes: int = 2000
     time_limit: float = 10.0  # s
+    method: str = "collocation"
 
     def __post_init__(self) -> None:
         tol = check_positive("options.tol", self.tol)
@@ -93,7 +105,11 @@ class SolverOptions:
         object.__setattr__(self, "tol", tol)
         if int(self.max_nodes) < 10:
             raise ParameterError("options.max_nodes", self.max_nodes, "must be >= 10")
-        object.__setattr__(self, "time_limit", check_positive("options.time_limit", self.time_limit))
+        object.__setattr__(
+            self, "time_limit", check_positive("options.time_limit", self.time_limit)
+        )
+        if self.method not in SOLVER_METHODS:
+            raise ParameterError("options.method", self.method, f"must be one of {SOLVER_METHODS}")
 
 
 @dataclass(frozen=True)
@@ -148,7 +164,9 @@ class StanceProblem:
         for name in ("start", "end"):
             l = getattr(self.boundary, name)[0]
             if not 0 < l <= self.params.l0 * (1 + 1e-12):
-                raise ParameterError(f"boundary.{name}[l]", l, f"must lie in (0, l0 = {self.params.l0}] m")
+                raise ParameterError(
+                    f"boundary.{name}[l]", l, f"must lie in (0, l0 = {self.params.l0}] m"
+                )
         if self.free_time and self.cost.rho_u == 0 and self.cost.rho_t == 0:
             raise IllPosedProblemError(
                 "cost.rho_t",
@@ -265,6 +283,13 @@ class _Stance:
 
     def fun_jac(self, s, Z, p=None):
         self._check_clock()
+        T = self.T(p)
+        J = T * self.physical_jac(Z)
+        if self.pr.free_time:
+            return J, self.physical_rhs(Z)[:, None, :]
+        return J
+
+    def physical_jac(self, Z):
         m = Z.shape[1]
         J = np.zeros((self.n, self.n, m))
         i2 = np.arange(2)
@@ -283,19 +308,11 @@ class _Stance:
             J[12, 13] = 1.0
             J[13, 0:6] = -self.kappa * g2
             J[15, 14] = -1.0
-        T = self.T(p)
-        if self.pr.free_time:
-            return T * J, self.physical_rhs(Z)[:, None, :]
-        return T * J
+        return J
 
     def hamiltonian(self, Z):
         y, P = Z[:6], Z[6:12]
-        H = (
-            -0.25 * np.sum(self.winv * P[4:6] ** 2)
-            + self.rho_t
-            + P[0:2] @ y[2:4]
-            + P[2:4] @ y[4:6]
-        )
+        H = -0.25 * np.sum(self.winv * P[4:6] ** 2) + self.rho_t + P[0:2] @ y[2:4] + P[2:4] @ y[4:6]
         if self.rho_u:
             H = H + self.rho_u * effort(y, self.p)
         if self.att:
@@ -364,7 +381,9 @@ def min_jerk_cost(boundary: StanceBoundary, T, weights) -> np.ndarray:
     return per @ np.asarray(weights)
 
 
-def optimal_free_time(boundary: StanceBoundary, rho_t: float, weights, bracket=(1e-3, 50.0)) -> float:
+def optimal_free_time(
+    boundary: StanceBoundary, rho_t: float, weights, bracket=(1e-3, 50.0)
+) -> float:
     """T* of the pure min-jerk free-time problem: −dJ*/dT = ρ_t, s.
 
     J*(T) is a sum of negative powers of T for fixed boundary states, so −dJ*/dT falls
@@ -374,7 +393,11 @@ def optimal_free_time(boundary: StanceBoundary, rho_t: float, weights, bracket=(
 
     def excess(T):
         h = 1e-6 * T
-        return -(min_jerk_cost(boundary, T + h, weights) - min_jerk_cost(boundary, T - h, weights)) / (2 * h) - rho_t
+        return (
+            -(min_jerk_cost(boundary, T + h, weights) - min_jerk_cost(boundary, T - h, weights))
+            / (2 * h)
+            - rho_t
+        )
 
     return float(brentq(excess, *bracket, xtol=1e-14, rtol=1e-12))
 
@@ -415,7 +438,9 @@ def _nominal(params: HopperParams, gait: GaitTarget) -> tuple[StanceBoundary, fl
     return b, passive_stance_time(b, params)
 
 
-def default_rho_t(params: HopperParams, cost: StanceCost | None = None, gait: GaitTarget | None = None) -> float:
+def default_rho_t(
+    params: HopperParams, cost: StanceCost | None = None, gait: GaitTarget | None = None
+) -> float:
     """Default time cost ρ_t = −dJ*/dT of the nominal min-jerk stance at T_nom, m²/s⁶.
 
     T_nom is the passive-spring stance time of the nominal hop (0.260 s at the defaults),
@@ -434,7 +459,9 @@ def nominal_stance_time(params: HopperParams, gait: GaitTarget | None = None) ->
     return _nominal(params, gait or GaitTarget())[1]
 
 
-def closed_form_stance(boundary: StanceBoundary, T: float, params: HopperParams, dpsi0: float = 0.0, psi0: float = 0.0) -> Trajectory:
+def closed_form_stance(
+    boundary: StanceBoundary, T: float, params: HopperParams, dpsi0: float = 0.0, psi0: float = 0.0
+) -> Trajectory:
     """The exact ρ_u = 0, fixed-T stance optimum as a :class:`Trajectory`.
 
     The flat outputs are exact (a quintic Hermite reproduces a quintic); ψ is tabulated
@@ -453,31 +480,49 @@ def closed_form_stance(boundary: StanceBoundary, T: float, params: HopperParams,
 
 
 def _closed_form_guess(problem: StanceProblem, T: float):
-    """Mesh, states and costates of the closed-form quintic at duration T."""
+    """``guess(s) -> Z``: states and consistent costates of the closed-form quintic at T."""
     coef = _quintic_coefs(problem.boundary, T)
-    s = np.linspace(0.0, 1.0, _INITIAL_MESH)
-    d = quintic_eval(coef[..., None], s, order=3)  # (4, 2, n) s-derivatives
-    y = (d[:3] / T ** np.arange(3)[:, None, None]).reshape(6, -1)
-    P = np.concatenate([quintic_costates(coef[:, i, None], T, problem.weights[i])(s)[None] for i in range(2)])
-    P = P.transpose(1, 0, 2).reshape(6, -1)  # [P_pos(l,γ), P_vel(l,γ), P_acc(l,γ)]
-    Z = np.concatenate([y, P])
-    if problem.attitude is not None:
-        flat = lambda x: quintic_eval(coef[..., None], np.atleast_1d(x), order=3).transpose(1, 0, 2)  # noqa: E731
-        psi = integrate_attitude(flat, s, T, "stance", problem.params, problem.dpsi0)
-        Z = np.concatenate([Z, psi[0:1], psi[1:2] / T, np.zeros((2, s.size))])
-    return s, Z
+    costates = [quintic_costates(coef[:, i, None], T, problem.weights[i]) for i in range(2)]
+
+    def flat(x):
+        return quintic_eval(coef[..., None], np.atleast_1d(x), order=3).transpose(1, 0, 2)
+
+    def guess(s):
+        d = flat(s).transpose(1, 0, 2)  # (4, 2, n) s-derivatives
+        y = (d[:3] / T ** np.arange(3)[:, None, None]).reshape(6, -1)
+        P = np.stack([c(s) for c in costates], axis=1).reshape(6, -1)
+        Z = np.concatenate([y, P])
+        if problem.attitude is not None:
+            psi = integrate_attitude(flat, s, T, "stance", problem.params, problem.dpsi0)
+            Z = np.concatenate([Z, psi[0:1], psi[1:2] / T, np.zeros((2, s.size))])
+        return Z
+
+    return guess
+
+
+def _mesh_guess(mesh, problem: StanceProblem):
+    """``guess(s) -> Z`` from a warm start's (nodes, Z, T), projected onto this problem."""
+    x, Z, _ = mesh
+    n = 16 if problem.attitude is not None else 12
+    if Z.shape[0] > n:
+        Z = Z[:n]
+    elif Z.shape[0] < n:
+        Z = np.concatenate([Z, np.zeros((n - Z.shape[0], Z.shape[1]))])
+    if x.size == Z.shape[1] and np.allclose(x, cgl_nodes(x.size - 1)):
+        interp = ChebyshevInterpolant(Z)
+        return interp
+    return lambda s: np.stack([np.interp(s, x, z) for z in Z])
 
 
 # --- the solve ------------------------------------------------------------------------
 
 
-def _cost_integral(sys: _Stance, sol, T: float) -> float:
-    x = sol.x
+def _cost_integral(sys: _Stance, sol, nodes, T: float) -> float:
+    """J = ∫ (wᵀWw + ρ_u e + ρ_t) dt by 5-point Gauss–Legendre on each mesh interval."""
+    x = nodes
     h = np.diff(x)
-    from .trajectory import _GL_W, _GL_X  # the same quadrature as the attitude integral
-
     sig = (x[:-1, None] + h[:, None] * _GL_X[None, :]).ravel()
-    Z = sol.sol(sig)
+    Z = sol(sig)
     P_acc = Z[10:12]
     L = 0.25 * np.sum(sys.winv[:, None] * P_acc**2, axis=0) + sys.rho_t
     if sys.rho_u:
@@ -485,24 +530,87 @@ def _cost_integral(sys: _Stance, sol, T: float) -> float:
     return float(T * np.sum(h * (L.reshape(h.size, -1) @ _GL_W)))
 
 
-def _run(problem: StanceProblem, options: SolverOptions, guess, deadline: float):
+@dataclass
+class _Raw:
+    status: int
+    message: str
+    sol: object  # callable s -> Z
+    nodes: np.ndarray
+    Z: np.ndarray
+    T: float
+    niter: int
+    max_residual: float
+    bc_residual: float
+
+
+def _bc_split(problem: StanceProblem):
+    b = problem.boundary
+    left_i, left_v = list(range(6)), list(b.start)
+    right_i, right_v = list(range(6)), list(b.end)
+    if problem.attitude is not None:
+        left_i += [12, 13]
+        left_v += [0.0, problem.dpsi0]
+        right_i += [12, 13]
+        right_v += [problem.attitude.psi_T, problem.attitude.dpsi_T]
+    return (np.array(left_i), np.array(left_v)), (np.array(right_i), np.array(right_v))
+
+
+def _solve_once(
+    problem: StanceProblem,
+    options: SolverOptions,
+    guess,
+    T0: float,
+    deadline: float,
+    min_degree: int = 0,
+) -> _Raw:
     sys = _Stance(problem, deadline)
-    s, Z, p = guess
-    kw = dict(fun_jac=sys.fun_jac, bc_jac=sys.bc_jac, tol=options.tol, bc_tol=options.tol, max_nodes=int(options.max_nodes))
+    if options.method == "collocation":
+        left, right = _bc_split(problem)
+        terminal = (sys.hamiltonian, sys.hamiltonian_grad) if problem.free_time else None
+        r = solve_collocation(
+            sys.physical_rhs,
+            sys.physical_jac,
+            left,
+            right,
+            guess,
+            T0,
+            problem.free_time,
+            terminal,
+            tol=options.tol,
+            deadline=deadline,
+            degrees=tuple(d for d in DEGREES if d >= min_degree) or DEGREES[-1:],
+        )
+        msg = {0: "converged", 1: "polynomial degree limit reached"}.get(r.status, r.message)
+        return _Raw(
+            r.status,
+            f"collocation: {msg} ({r.message})",
+            r.interpolant,
+            r.nodes,
+            r.Z,
+            r.T,
+            r.niter,
+            r.residual,
+            r.bc_residual,
+        )
+    s = np.linspace(0.0, 1.0, _INITIAL_MESH)
+    kw = dict(
+        fun_jac=sys.fun_jac,
+        bc_jac=sys.bc_jac,
+        tol=options.tol,
+        bc_tol=options.tol,
+        max_nodes=int(options.max_nodes),
+    )
     if problem.free_time:
-        return sys, solve_bvp(sys.fun, sys.bc, s, Z, p=np.atleast_1d(p), **kw)
-    return sys, solve_bvp(sys.fun, sys.bc, s, Z, **kw)
-
-
-def _adapt_guess(guess, problem: StanceProblem):
-    """Project a warm start (mesh, states, T) onto this problem's state count."""
-    s, Z, p = guess
-    n = 16 if problem.attitude is not None else 12
-    if Z.shape[0] > n:
-        Z = Z[:n]
-    elif Z.shape[0] < n:
-        Z = np.concatenate([Z, np.zeros((n - Z.shape[0], Z.shape[1]))])
-    return s, Z, p
+        sol = solve_bvp(sys.fun, sys.bc, s, guess(s), p=np.array([T0]), **kw)
+        T = float(sol.p[0])
+    else:
+        sol = solve_bvp(sys.fun, sys.bc, s, guess(s), **kw)
+        T = float(problem.T)
+    res = float(np.max(sol.rms_residuals)) if sol.rms_residuals.size else math.nan
+    bc_res = float(np.max(np.abs(sys.bc(sol.y[:, 0], sol.y[:, -1], sol.p))))
+    return _Raw(
+        sol.status, f"solve_bvp: {sol.message}", sol.sol, sol.x, sol.y, T, sol.niter, res, bc_res
+    )
 
 
 def solve_stance(
@@ -510,11 +618,14 @@ def solve_stance(
     options: SolverOptions | None = None,
     warm_start: StanceSolution | None = None,
 ) -> StanceSolution:
-    """Solve one stance BVP with ``scipy.integrate.solve_bvp`` and analytic Jacobians.
+    """Solve one stance BVP.
 
-    The initial guess is, in order of preference: ``warm_start``'s converged mesh; the
-    exact ρ_u = 0 optimum (closed-form quintic at the fixed T, or at the analytic free-time
-    T* for ρ_t); for ρ_u > 0 a continuation from it in ρ_u if a direct solve fails.
+    ``options.method`` picks Chebyshev collocation with Newton (``"collocation"``, the
+    default) or ``scipy.integrate.solve_bvp`` with analytic Jacobians (``"solve_bvp"``,
+    the reference). The initial guess is, in order of preference: ``warm_start``'s
+    converged nodes; the exact ρ_u = 0 optimum (closed-form quintic at the fixed T, or at
+    the analytic free-time T* for ρ_t). For ρ_u > 0, a failed direct solve is retried by
+    continuation in ρ_u from that exact optimum.
 
     Parameters
     ----------
@@ -536,52 +647,84 @@ def solve_stance(
     T_nom = nominal_stance_time(p)
     window = (T_WINDOW[0] * T_nom, T_WINDOW[1] * T_nom)
     try:
+        min_degree = 0
         if warm_start is not None and warm_start.mesh is not None:
-            guesses = [_adapt_guess(warm_start.mesh, problem)]
+            guess = _mesh_guess(warm_start.mesh, problem)
+            T0 = warm_start.duration if problem.free_time else problem.T
+            if isinstance(guess, ChebyshevInterpolant):
+                min_degree = guess.N
         else:
-            if problem.free_time:
-                T_seed = optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
-            else:
-                T_seed = problem.T
-            s, Z = _closed_form_guess(problem, T_seed)
-            guesses = [(s, Z, T_seed)]
-        sys, sol = _run(problem, options, guesses[0], deadline)
-        iters = sol.niter
-        if sol.status != 0 and problem.cost.rho_u > 0:
+            T0 = (
+                optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
+                if problem.free_time
+                else problem.T
+            )
+            guess = _closed_form_guess(problem, T0)
+        raw = _solve_once(problem, options, guess, T0, deadline, min_degree)
+        iters = raw.niter
+        if raw.status != 0 and problem.cost.rho_u > 0:
             # Continuation in ρ_u from the exact ρ_u = 0 optimum.
-            guess = guesses[-1]
+            if problem.free_time:
+                T0 = optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
+            guess = _closed_form_guess(problem, T0)
+            fixed_rho_t = problem.rho_t if problem.free_time else problem.cost.rho_t
             for frac in _CONTINUATION_STEPS[1:]:
-                sub = replace(problem, cost=replace(problem.cost, rho_u=frac * problem.cost.rho_u, rho_t=problem.rho_t if problem.free_time else problem.cost.rho_t))
-                sys, sol = _run(sub, options, guess, deadline)
-                iters += sol.niter
-                if sol.status != 0:
+                sub = replace(
+                    problem,
+                    cost=replace(problem.cost, rho_u=frac * problem.cost.rho_u, rho_t=fixed_rho_t),
+                )
+                raw = _solve_once(sub, options, guess, T0, deadline)
+                iters += raw.niter
+                if raw.status != 0:
                     break
-                guess = (sol.x, sol.y, sol.p[0] if problem.free_time else None)
+                guess, T0 = raw.sol, raw.T
     except SolveTimeout as exc:
         return StanceSolution(SolveStatus.TIMEOUT, str(exc), solve_time=time.perf_counter() - t0)
     except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError) as exc:
-        return StanceSolution(SolveStatus.ERROR, f"{type(exc).__name__}: {exc}", solve_time=time.perf_counter() - t0)
+        return StanceSolution(
+            SolveStatus.ERROR, f"{type(exc).__name__}: {exc}", solve_time=time.perf_counter() - t0
+        )
 
-    T = float(sol.p[0]) if problem.free_time else float(problem.T)
+    T = raw.T
+    sys = _Stance(problem, np.inf)
     out = StanceSolution(
-        status=SolveStatus(sol.status),
-        message=sol.message,
-        max_residual=float(np.max(sol.rms_residuals)) if sol.rms_residuals.size else math.nan,
-        bc_residual=float(np.max(np.abs(sys.bc(sol.y[:, 0], sol.y[:, -1], sol.p)))),
+        status=SolveStatus(raw.status),
+        message=raw.message,
+        max_residual=raw.max_residual,
+        bc_residual=raw.bc_residual,
         duration=T,
         iterations=int(iters),
-        branch="fixed" if not problem.free_time else ("primary" if window[0] <= T <= window[1] else "outside-window"),
-        n_nodes=int(sol.x.size),
+        branch="fixed"
+        if not problem.free_time
+        else ("primary" if window[0] <= T <= window[1] else "outside-window"),
+        n_nodes=int(raw.nodes.size),
     )
-    if out.status == SolveStatus.CONVERGED and not np.all(np.isfinite(sol.y)):
-        out.status, out.message = SolveStatus.NONFINITE, "solution contains non-finite values"
+    if out.status == SolveStatus.CONVERGED and not (
+        np.all(np.isfinite(raw.Z)) and np.isfinite(T) and T > 0
+    ):
+        out.status, out.message = (
+            SolveStatus.NONFINITE,
+            "solution contains non-finite values or T <= 0",
+        )
     if out.status == SolveStatus.CONVERGED and out.branch == "outside-window":
         out.status = SolveStatus.OUTSIDE_WINDOW
-        out.message = f"free time T = {T:.4g} s converged outside the window [{window[0]:.3g}, {window[1]:.3g}] s"
+        out.message = (
+            f"free time T = {T:.4g} s converged outside the window "
+            f"[{window[0]:.3g}, {window[1]:.3g}] s"
+        )
     if out.status == SolveStatus.CONVERGED:
-        out.cost = _cost_integral(sys, sol, T)
-        backend = SplineBackend(sol.sol, T, problem.weights, sol.x, problem.attitude is not None, "stance", p, problem.dpsi0)
+        out.cost = _cost_integral(sys, raw.sol, raw.nodes, T)
+        backend = SplineBackend(
+            raw.sol,
+            T,
+            problem.weights,
+            raw.nodes,
+            problem.attitude is not None,
+            "stance",
+            p,
+            problem.dpsi0,
+        )
         out.trajectory = Trajectory(backend, T, p, "stance")
-        out.mesh = (sol.x, sol.y, T if problem.free_time else None)
+        out.mesh = (raw.nodes, raw.Z, T)
     out.solve_time = time.perf_counter() - t0
     return out

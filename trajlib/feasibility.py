@@ -13,7 +13,13 @@ import numpy as np
 
 from .trajectory import Trajectory
 
-__all__ = ["FeasibilityReport", "feasibility", "FEASIBILITY_SAMPLES", "NORMAL_FORCE_EPS", "FRICTION_DEADBAND"]
+__all__ = [
+    "FeasibilityReport",
+    "feasibility",
+    "FEASIBILITY_SAMPLES",
+    "NORMAL_FORCE_EPS",
+    "FRICTION_DEADBAND",
+]
 
 FEASIBILITY_SAMPLES = 201  # uniform samples over [0, T], endpoints excluded from checks
 NORMAL_FORCE_EPS = 1e-6  # fraction of m·g by which N may dip below 0 (round-off)

@@ -134,7 +134,7 @@ def effort(Y, params: HopperParams):
 
 
 def _a1_gradient(Y, params: HopperParams):
-    l, gam, dl, dgam = Y[0], Y[1], Y[2], Y[3]
+    l, gam, dgam = Y[0], Y[1], Y[3]
     one = np.ones_like(l)
     zero = np.zeros_like(l)
     return np.stack(

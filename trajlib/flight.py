@@ -103,7 +103,9 @@ def plan_flight(
     T = float(flight_time(y_lo, liftoff.dy, y_td, params))
     dy_td = liftoff.dy - params.g * T
     dgamma_td = float(flat_state_at_contact(gamma_d, liftoff.dx, dy_td, params)[3])
-    coef = flight_quintic(liftoff.gamma, liftoff.dgamma, liftoff.ddgamma, gamma_d, dgamma_td, 0.0, T)
+    coef = flight_quintic(
+        liftoff.gamma, liftoff.dgamma, liftoff.ddgamma, gamma_d, dgamma_td, 0.0, T
+    )
 
     def flat(s):
         s = np.atleast_1d(s)
@@ -157,5 +159,7 @@ def solve_flight_bvp(start, end, T: float, tol: float = 1e-8, max_nodes: int = 5
     coef = quintic_coefficients(start, end, T)
     s = np.linspace(0.0, 1.0, 9)
     d = quintic_eval(coef[:, None], s, order=3)
-    Z0 = np.concatenate([d[:3] / T ** np.arange(3)[:, None], quintic_costates(coef[:, None], T, 1.0)(s)])
+    Z0 = np.concatenate(
+        [d[:3] / T ** np.arange(3)[:, None], quintic_costates(coef[:, None], T, 1.0)(s)]
+    )
     return solve_bvp(fun, bc, s, Z0, fun_jac=fun_jac, tol=tol, max_nodes=max_nodes)

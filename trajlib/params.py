@@ -147,9 +147,7 @@ class StanceCost:
     def __post_init__(self) -> None:
         object.__setattr__(self, "w_l", check_positive("cost.w_l", self.w_l))
         object.__setattr__(self, "w_gamma", check_positive("cost.w_gamma", self.w_gamma))
-        object.__setattr__(
-            self, "rho_u", check_positive("cost.rho_u", self.rho_u, allow_zero=True)
-        )
+        object.__setattr__(self, "rho_u", check_positive("cost.rho_u", self.rho_u, allow_zero=True))
         if self.rho_t is not None:
             object.__setattr__(
                 self, "rho_t", check_positive("cost.rho_t", self.rho_t, allow_zero=True)
@@ -158,5 +156,3 @@ class StanceCost:
     def jerk_weights(self, params: HopperParams) -> tuple[float, float]:
         """Diagonal of W, (w_l, w_gamma·l0²), in m²/(m²) and m²/rad²."""
         return (self.w_l, self.w_gamma * params.l0**2)
-
-

@@ -297,7 +297,7 @@ class Trajectory:
         s = self._s(t, extrapolate)
         flat_s = self.backend.flat(s)
         d = flat_s / self.duration ** np.arange(4)[None, :, None]
-        out = dict(zip(_FLAT_NAMES, np.concatenate([d[0], d[1]])))
+        out = dict(zip(_FLAT_NAMES, np.concatenate([d[0], d[1]]), strict=True))
         Y = np.concatenate([d[:, 0], d[:, 1], d[:, 2]])
         p = self.params
         u1, u2 = phase_inputs(self.phase, Y, p)
