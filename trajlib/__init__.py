@@ -46,6 +46,7 @@ from .flatness import (
     stance_accelerations,
     stance_inputs,
 )
+from .feasibility import FeasibilityReport, feasibility
 from .flight import FlightPlan, LiftoffState, plan_flight, solve_flight_bvp
 from .params import GaitTarget, HopperParams, StanceCost
 from .placement import (
@@ -76,6 +77,7 @@ __all__ = [
     "DEFAULT_SAMPLES",
     "ExtrapolationError",
     "FOOT_PLACEMENT_GAIN",
+    "FeasibilityReport",
     "FlightPlan",
     "GaitTarget",
     "HopperParams",
@@ -102,6 +104,7 @@ __all__ = [
     "default_rho_t",
     "effort",
     "effort_gradient",
+    "feasibility",
     "flat_state_at_contact",
     "flight_rhs",
     "flight_time",

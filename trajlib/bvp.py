@@ -61,7 +61,8 @@ SOLVER_METHODS = ("collocation", "solve_bvp")
 T_WINDOW = (0.3, 2.0)  # admissible free stance time, as multiples of T_nom
 CLOSED_FORM_NODES = 21  # nodes used to tabulate ψ for closed-form trajectories
 _INITIAL_MESH = 9  # nodes of the closed-form initial guess
-_CONTINUATION_STEPS = (0.0, 0.1, 1.0)  # fractions of ρ_u tried when a direct solve fails
+_RHO_U_STEPS = (0.1, 1.0)  # fractions of ρ_u on the continuation path
+_ATTITUDE_STEPS = (0.5, 1.0)  # fractions of the way from the free ψ(T), ψ̇(T) to the target
 
 
 class SolveStatus(IntEnum):
@@ -564,7 +565,10 @@ def _solve_once(
     min_degree: int = 0,
 ) -> _Raw:
     sys = _Stance(problem, deadline)
-    if options.method == "collocation":
+    # The attitude-augmented discretisation is too ill-conditioned for collocation's dense
+    # Newton (equilibrated condition number ~1e12 against ~1e8 without it), so the
+    # augmented problem always goes to solve_bvp.
+    if options.method == "collocation" and problem.attitude is None:
         left, right = _bc_split(problem)
         terminal = (sys.hamiltonian, sys.hamiltonian_grad) if problem.free_time else None
         r = solve_collocation(
@@ -613,6 +617,74 @@ def _solve_once(
     )
 
 
+def _exact_seed(problem: StanceProblem):
+    """Guess and T of the exact ρ_u = 0 optimum (closed form, analytic free-time T*)."""
+    if problem.free_time:
+        T0 = optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
+    else:
+        T0 = problem.T
+    return _closed_form_guess(problem, T0), T0
+
+
+def _with_attitude_states(raw: _Raw, problem: StanceProblem):
+    """Guess for the augmented problem from an unaugmented solution: its own ψ, zero costates."""
+    backend = SplineBackend(
+        raw.sol, raw.T, problem.weights, raw.nodes, False, "stance", problem.params, problem.dpsi0
+    )
+
+    def guess(s):
+        s = np.atleast_1d(s)
+        att = backend.attitude(s)
+        Z = raw.sol(s)[:12]
+        return np.concatenate([Z, att[0:1], att[1:2] / raw.T, np.zeros((2, s.size))])
+
+    free_end = backend.attitude(np.array([1.0]))[:, 0] * np.array([1.0, 1.0 / raw.T])
+    return guess, free_end
+
+
+def _solve_with_homotopy(problem, options, warm_start, deadline):
+    """Direct solve from the best guess; on failure, a continuation path from the exact optimum.
+
+    The path first raises ρ_u from 0 (the closed form is exact there) on the problem
+    without attitude terms, then moves the terminal attitude from where the body would
+    end up by itself (where the attitude costates are exactly zero) to the target.
+    """
+    if warm_start is not None and warm_start.mesh is not None:
+        guess = _mesh_guess(warm_start.mesh, problem)
+        T0 = warm_start.duration if problem.free_time else problem.T
+        min_degree = guess.N if isinstance(guess, ChebyshevInterpolant) else 0
+    else:
+        (guess, T0), min_degree = _exact_seed(problem), 0
+    raw = _solve_once(problem, options, guess, T0, deadline, min_degree)
+    iters = raw.niter
+    if raw.status == 0 or (problem.cost.rho_u == 0 and problem.attitude is None):
+        return raw, iters
+    fixed_rho_t = problem.rho_t if problem.free_time else problem.cost.rho_t
+    base = replace(problem, attitude=None, cost=replace(problem.cost, rho_t=fixed_rho_t))
+    guess, T0 = _exact_seed(base)
+    fracs = _RHO_U_STEPS if problem.cost.rho_u > 0 else (0.0,)
+    for frac in fracs:
+        sub = replace(base, cost=replace(base.cost, rho_u=frac * problem.cost.rho_u))
+        raw = _solve_once(sub, options, guess, T0, deadline)
+        iters += raw.niter
+        if raw.status != 0:
+            return raw, iters
+        guess, T0 = raw.sol, raw.T
+    if problem.attitude is None:
+        return raw, iters
+    guess, free_end = _with_attitude_states(raw, problem)
+    goal = np.array([problem.attitude.psi_T, problem.attitude.dpsi_T])
+    for lam in _ATTITUDE_STEPS:
+        psi_T, dpsi_T = free_end + lam * (goal - free_end)
+        sub = replace(problem, attitude=AttitudeTarget(psi_T, dpsi_T))
+        raw = _solve_once(sub, options, guess, T0, deadline)
+        iters += raw.niter
+        if raw.status != 0:
+            return raw, iters
+        guess, T0 = raw.sol, raw.T
+    return raw, iters
+
+
 def solve_stance(
     problem: StanceProblem,
     options: SolverOptions | None = None,
@@ -647,37 +719,13 @@ def solve_stance(
     T_nom = nominal_stance_time(p)
     window = (T_WINDOW[0] * T_nom, T_WINDOW[1] * T_nom)
     try:
-        min_degree = 0
-        if warm_start is not None and warm_start.mesh is not None:
-            guess = _mesh_guess(warm_start.mesh, problem)
-            T0 = warm_start.duration if problem.free_time else problem.T
-            if isinstance(guess, ChebyshevInterpolant):
-                min_degree = guess.N
-        else:
-            T0 = (
-                optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
-                if problem.free_time
-                else problem.T
-            )
-            guess = _closed_form_guess(problem, T0)
-        raw = _solve_once(problem, options, guess, T0, deadline, min_degree)
-        iters = raw.niter
-        if raw.status != 0 and problem.cost.rho_u > 0:
-            # Continuation in ρ_u from the exact ρ_u = 0 optimum.
-            if problem.free_time:
-                T0 = optimal_free_time(problem.boundary, problem.rho_t, problem.weights)
-            guess = _closed_form_guess(problem, T0)
-            fixed_rho_t = problem.rho_t if problem.free_time else problem.cost.rho_t
-            for frac in _CONTINUATION_STEPS[1:]:
-                sub = replace(
-                    problem,
-                    cost=replace(problem.cost, rho_u=frac * problem.cost.rho_u, rho_t=fixed_rho_t),
-                )
-                raw = _solve_once(sub, options, guess, T0, deadline)
-                iters += raw.niter
-                if raw.status != 0:
-                    break
-                guess, T0 = raw.sol, raw.T
+        raw, iters = _solve_with_homotopy(problem, options, warm_start, deadline)
+        if raw.status != 0 and options.method == "collocation" and problem.attitude is None:
+            first = raw.message
+            fallback = replace(options, method="solve_bvp")
+            raw, more = _solve_with_homotopy(problem, fallback, None, deadline)
+            iters += more
+            raw.message = f"{first}; fell back to {raw.message}"
     except SolveTimeout as exc:
         return StanceSolution(SolveStatus.TIMEOUT, str(exc), solve_time=time.perf_counter() - t0)
     except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError) as exc:

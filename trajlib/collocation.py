@@ -269,6 +269,20 @@ def _assemble(disc, rhs, jac, lv, rv, Z, T, terminal, want_jac=True):
     return r, A
 
 
+def _equilibrated_solve(A, b):
+    """Solve A x = b after scaling columns, then rows, to unit max-norm.
+
+    States (~1) and costates (~1e6) differ by many orders; equilibration keeps the LU
+    pivoting meaningful.
+    """
+    col = np.max(np.abs(A), axis=0)
+    col[col == 0] = 1.0
+    As = A / col
+    row = np.max(np.abs(As), axis=1)
+    row[row == 0] = 1.0
+    return np.linalg.solve(As / row[:, None], b / row) / col
+
+
 def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
     n, m = disc.n, disc.m
 
@@ -285,7 +299,7 @@ def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
         if time.perf_counter() > deadline:
             raise SolveTimeout("collocation solve exceeded its time limit")
         try:
-            dx = np.linalg.solve(A, -r)
+            dx = _equilibrated_solve(A, -r)
         except np.linalg.LinAlgError:
             return Z, T, it, False, "singular Jacobian"
         if not np.all(np.isfinite(dx)):
