@@ -6,6 +6,7 @@ import pytest
 import trajlib as tl
 from trajlib.bvp import min_jerk_cost
 
+
 def _quintic_flat(boundary, T, t):
     coef = tl.quintic_coefficients(boundary.start.reshape(3, 2), boundary.end.reshape(3, 2), T)
     d = tl.quintic_eval(coef[..., None], t / T, order=3)  # (4, 2, n)
@@ -39,7 +40,9 @@ def test_stance_bvp_matches_closed_form(params, nominal, method):
     Y = ends.transpose(1, 0, 2).reshape(6, 2)
     np.testing.assert_allclose(Y[:, 0], nominal.start, atol=1e-8)
     np.testing.assert_allclose(Y[:, 1], nominal.end, atol=1e-8)
-    assert sol.cost == pytest.approx(float(min_jerk_cost(nominal, T, (1.0, params.l0**2))), rel=1e-8)
+    assert sol.cost == pytest.approx(
+        float(min_jerk_cost(nominal, T, (1.0, params.l0**2))), rel=1e-8
+    )
 
 
 def test_flight_bvp_matches_closed_form(params):

@@ -42,7 +42,9 @@ def test_gradients_match_finite_differences(params, fun, grad):
         assert g[k] == pytest.approx(fd, rel=1e-6, abs=1e-6)
 
 
-@pytest.mark.parametrize(("grad", "hess"), [(effort_gradient, effort_hessian), (u2_gradient, u2_hessian)])
+@pytest.mark.parametrize(
+    ("grad", "hess"), [(effort_gradient, effort_hessian), (u2_gradient, u2_hessian)]
+)
 def test_hessians_match_finite_differences(params, grad, hess):
     Y = np.array([0.41, 0.12, -1.1, 0.33, 2.2, -3.9])
     H = hess(Y, params)
@@ -72,7 +74,9 @@ def test_forward_integration_reproduces_flat_trajectory(params, nominal):
 
 
 def test_consistent_conditions_have_zero_force_and_positive_normal_force(params, nominal):
-    np.testing.assert_allclose(nominal.start[2:], [-2.46000686, -0.36425999, -9.70485225, -1.84094104], rtol=1e-6)
+    np.testing.assert_allclose(
+        nominal.start[2:], [-2.46000686, -0.36425999, -9.70485225, -1.84094104], rtol=1e-6
+    )
     for cost in (tl.StanceCost(), tl.StanceCost(rho_u=1e4)):
         sol = tl.solve_stance(tl.StanceProblem(nominal, params, cost))
         assert sol.success, sol.message
@@ -126,4 +130,6 @@ def test_flight_rotation_follows_angular_momentum(params):
     # J_leg γ̇ + I_b ψ̇ is conserved, so ψ(T) = −(J_leg/I_b)(Δγ − γ̇_lo·T).
     expect = -params.J_leg / params.I_b * (ch["gamma"][0] - lo.gamma - lo.dgamma * plan.duration)
     assert ch["psi"][0] == pytest.approx(expect, abs=1e-9)
-    assert ch["dpsi"][0] == pytest.approx(-params.J_leg / params.I_b * (ch["dgamma"][0] - lo.dgamma), abs=1e-9)
+    assert ch["dpsi"][0] == pytest.approx(
+        -params.J_leg / params.I_b * (ch["dgamma"][0] - lo.dgamma), abs=1e-9
+    )

@@ -58,7 +58,9 @@ __all__ = [
 ]
 
 SOLVER_METHODS = ("collocation", "solve_bvp")
-T_WINDOW = (0.3, 2.0)  # admissible free stance time, as multiples of T_nom
+# Admissible free stance time, as multiples of the spring half-period π√(m/k): wide enough
+# for every nominal-like hop, narrow enough to exclude the extra-bounce minimum near 3×.
+T_WINDOW = (0.3, 2.5)
 CLOSED_FORM_NODES = 21  # nodes used to tabulate ψ for closed-form trajectories
 _INITIAL_MESH = 9  # nodes of the closed-form initial guess
 _RHO_U_STEPS = (0.1, 1.0)  # fractions of ρ_u on the continuation path
@@ -716,8 +718,7 @@ def solve_stance(
     t0 = time.perf_counter()
     deadline = t0 + options.time_limit
     p = problem.params
-    T_nom = nominal_stance_time(p)
-    window = (T_WINDOW[0] * T_nom, T_WINDOW[1] * T_nom)
+    window = (T_WINDOW[0] * p.stance_half_period, T_WINDOW[1] * p.stance_half_period)
     try:
         raw, iters = _solve_with_homotopy(problem, options, warm_start, deadline)
         if raw.status != 0 and options.method == "collocation" and problem.attitude is None:

@@ -284,6 +284,12 @@ def _equilibrated_solve(A, b):
 
 
 def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
+    """Damped Newton; the line search measures each residual row against its own scale.
+
+    Rows mix states (~1) and costates (~1e6), so the plain 2-norm is blind to the state
+    rows. Each row is divided by 1 + Σ_j |A_ij x_j| (the size of its terms) at the start
+    of the iteration.
+    """
     n, m = disc.n, disc.m
 
     def pack(Z, T):
@@ -294,7 +300,6 @@ def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
 
     x = pack(Z, T)
     r, A = _assemble(disc, rhs, jac, lv, rv, Z, T, terminal)
-    norm = np.linalg.norm(r)
     for it in range(1, MAX_NEWTON + 1):
         if time.perf_counter() > deadline:
             raise SolveTimeout("collocation solve exceeded its time limit")
@@ -304,25 +309,26 @@ def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
             return Z, T, it, False, "singular Jacobian"
         if not np.all(np.isfinite(dx)):
             return Z, T, it, False, "singular Jacobian (non-finite step)"
-        if np.max(np.abs(dx) / (1 + np.abs(x))) < NEWTON_STEP_TOL:
+        step = np.max(np.abs(dx) / (1 + np.abs(x)))
+        if step < NEWTON_STEP_TOL:
             return Z, T, it, True, "converged"
+        weight = 1.0 / (1.0 + np.abs(A) @ np.abs(x))
+        norm = np.linalg.norm(weight * r)
         alpha = 1.0
         for _ in range(MAX_HALVINGS):
             x_new = x + alpha * dx
             Zn, Tn = unpack(x_new)
             if not disc.free or Tn > 0:
                 r_new, _ = _assemble(disc, rhs, jac, lv, rv, Zn, Tn, terminal, want_jac=False)
-                norm_new = np.linalg.norm(r_new)
+                norm_new = np.linalg.norm(weight * r_new)
                 if np.isfinite(norm_new) and norm_new <= norm:
                     break
             alpha /= 2
         else:
             return Z, T, it, False, "line search failed"
-        step = np.max(np.abs(alpha * dx) / (1 + np.abs(x)))
         x = x_new
         Z, T = unpack(x)
         r, A = _assemble(disc, rhs, jac, lv, rv, Z, T, terminal)
-        norm = np.linalg.norm(r)
-        if step < NEWTON_STEP_TOL and alpha == 1.0:
+        if alpha * step < NEWTON_STEP_TOL:
             return Z, T, it, True, "converged"
     return Z, T, MAX_NEWTON, False, "Newton iteration did not converge"
