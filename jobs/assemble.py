@@ -1,0 +1,162 @@
+"""The single writer's side: shard results → :class:`StanceLibrary`, with the held-out check.
+
+Held-out error norm, per channel of :data:`trajlib.library.ERROR_CHANNELS`: the max over
+the library's normalised-time samples of |interpolated − direct| in physical units (the
+k-th derivative is d^k/ds^k over T^k, each with its own T), and |ΔT| for the duration.
+Per cell, the estimate is the spec's safety factor times the largest error observed at the
+cell's held-out points (its midpoint and any random points in it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from trajlib import SampledBackend, SolveStatus, Trajectory, default_rho_t
+from trajlib.library import (
+    ERROR_CHANNELS,
+    RECORD_FIELDS,
+    Axis,
+    HeldOut,
+    StanceLibrary,
+    empty_records,
+)
+from trajlib.lookup import StanceLookup
+
+from .grid import GridSpec
+from .shards import GRID, ShardTask, heldout_points
+
+__all__ = ["assemble_grid", "heldout_check", "build_library_object", "channel_errors"]
+
+_TRAJ_CHANNELS = tuple(c for c in ERROR_CHANNELS if c != "T")
+
+
+def assemble_grid(spec: GridSpec, results: list[tuple[ShardTask, dict]]) -> StanceLibrary:
+    """Scatter grid-shard results into a library (without the held-out check).
+
+    Raises
+    ------
+    ValueError
+        If a grid point is missing or duplicated.
+    """
+    G = spec.shape
+    n = int(np.prod(G))
+    N = spec.time_samples
+    records = {k: v.reshape(-1) for k, v in empty_records(G).items()}
+    flat = np.full((n, 2, 4, N), np.nan)
+    psi = np.full((n, 3, N), np.nan)
+    seen = np.zeros(n, dtype=np.int64)
+    for task, res in results:
+        if task.kind != GRID:
+            continue
+        ids = task.ids
+        seen[ids] += 1
+        for name in RECORD_FIELDS:
+            records[name][ids] = res[name]
+        flat[ids], psi[ids] = res["flat"], res["psi"]
+    if np.any(seen != 1):
+        bad = np.flatnonzero(seen != 1)
+        raise ValueError(
+            f"grid points {bad[:10].tolist()} have {seen[bad[:10]].tolist()} results, "
+            "not exactly one each."
+        )
+    conv = records["status"] == SolveStatus.CONVERGED
+    duration = np.where(conv, records["duration"], np.nan)
+    flat[~conv], psi[~conv] = np.nan, np.nan
+    return StanceLibrary(
+        axes=tuple(Axis(a.name, np.asarray(a.values), a.units, a.description) for a in spec.axes),
+        s=np.linspace(0.0, 1.0, N),
+        flat=flat.reshape(G + (2, 4, N)),
+        psi=psi.reshape(G + (3, N)),
+        duration=duration.reshape(G),
+        records={k: v.reshape(G) for k, v in records.items()},
+        params=spec.params,
+        cost=_cost_dict(spec),
+        convention=spec.convention,
+        constants=spec.constants_dict,
+        grid_spec=spec.to_dict(),
+    )
+
+
+def _cost_dict(spec: GridSpec) -> dict:
+    """The cost weights, plus the time cost in force (what StanceProblem.rho_t resolves to)."""
+    d = spec.to_dict()["cost"]
+    free = "T" not in spec.axis_names and "T" not in spec.constants_dict
+    if not free:
+        rho_t = 0.0
+    elif spec.cost.rho_t is None:
+        rho_t = default_rho_t(spec.params, replace(spec.cost, rho_u=0.0, rho_t=0.0))
+    else:
+        rho_t = spec.cost.rho_t
+    d["rho_t_effective"], d["free_time"] = float(rho_t), free
+    return d
+
+
+def _trajectory(flat, psi_rel, T, s, params, dpsi0) -> Trajectory:
+    rate = dpsi0 * T
+    psi = np.stack([psi_rel[0] + rate * s, psi_rel[1] + rate, psi_rel[2]])
+    return Trajectory(SampledBackend(s, flat[:, :3], psi), T, params, "stance")
+
+
+def channel_errors(a: Trajectory, b: Trajectory, s: np.ndarray) -> np.ndarray:
+    """Per-channel max over normalised time ``s`` of |a − b|, then |ΔT|; (len(ERROR_CHANNELS),)."""
+    ea = a.evaluate(s * a.duration, _TRAJ_CHANNELS)
+    eb = b.evaluate(s * b.duration, _TRAJ_CHANNELS)
+    errs = [float(np.max(np.abs(ea[c] - eb[c]))) for c in _TRAJ_CHANNELS]
+    return np.array(errs + [abs(a.duration - b.duration)])
+
+
+def heldout_check(
+    spec: GridSpec, lib: StanceLibrary, results: list[tuple[ShardTask, dict]]
+) -> HeldOut:
+    """Compare interpolation against the direct held-out solves; per-cell error estimates."""
+    points, kind, cell = heldout_points(spec)
+    m, C = points.shape[0], len(ERROR_CHANNELS)
+    status = np.full(m, int(SolveStatus.ERROR), dtype=np.int8)
+    solve_time = np.full(m, np.nan)
+    flat = np.full((m, 2, 4, spec.time_samples), np.nan)
+    psi = np.full((m, 3, spec.time_samples), np.nan)
+    duration = np.full(m, np.nan)
+    for task, res in results:
+        if task.kind == GRID:
+            continue
+        status[task.ids], solve_time[task.ids] = res["status"], res["solve_time"]
+        flat[task.ids], psi[task.ids], duration[task.ids] = res["flat"], res["psi"], res["duration"]
+    look = StanceLookup(lib)
+    error = np.full((m, C), np.nan)
+    usable = (
+        (status == SolveStatus.CONVERGED) & look.cell_ok[tuple(cell.T)] if m else np.zeros(0, bool)
+    )
+    idx = np.flatnonzero(usable)
+    if idx.size:
+        interp = look.trajectories(points[idx])
+        for j, i in enumerate(idx):
+            dpsi0 = spec.inputs(points[i])["dpsi0"]
+            direct = _trajectory(flat[i], psi[i], float(duration[i]), lib.s, lib.params, dpsi0)
+            error[i] = channel_errors(interp[j], direct, lib.s)
+    cshape = tuple(n - 1 for n in lib.shape)
+    cell_error = np.full(cshape + (C,), np.nan)
+    flat_cell = np.ravel_multi_index(tuple(cell.T), cshape) if m else np.zeros(0, np.int64)
+    est = cell_error.reshape(-1, C)
+    for i in idx:
+        c = flat_cell[i]
+        est[c] = np.fmax(est[c], error[i])
+    est *= spec.heldout.safety_factor
+    return HeldOut(
+        points=points,
+        kind=kind,
+        cell=cell.astype(np.int32),
+        status=status,
+        solve_time=solve_time,
+        error=error,
+        cell_error=est.reshape(cshape + (C,)),
+        safety_factor=spec.heldout.safety_factor,
+        seed=spec.heldout.seed,
+    )
+
+
+def build_library_object(spec: GridSpec, results: list[tuple[ShardTask, dict]]) -> StanceLibrary:
+    """The complete library of a spec from all its shard results."""
+    lib = assemble_grid(spec, results)
+    return replace(lib, heldout=heldout_check(spec, lib, results))

@@ -1,0 +1,296 @@
+"""``hopper-library``: build a stance library from a grid spec, or validate one.
+
+Usage::
+
+    hopper-library build [SPEC] --out PATH [--set KEY=VALUE ...] [--workers N]
+                         [--scheduler ADDRESS] [--no-progress] [--restart] [--force]
+    hopper-library validate PATH [--min-converged F] [--max-residual R] [--json]
+    hopper-library spec [SPEC] [--set KEY=VALUE ...]
+
+SPEC is a TOML file or a preset name (``default``, ``large``; default ``default``). The
+build keeps finished shards in ``PATH.parts/`` and resumes from them; it publishes PATH
+atomically and removes the work directory when done. Exit codes: 0 success, 1 validation
+found problems, 2 usage, 3 bad spec or work directory, 4 unreadable library or I/O error,
+5 a missing optional dependency, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from trajlib.library import LibraryError, read_library, validate_library, write_library
+
+from .assemble import build_library_object
+from .execute import MissingExtraError, run_shards
+from .grid import GridSpec, GridSpecError, load_spec, spec_digest
+from .shards import ShardStore, WorkDirError, plan_grid, plan_heldout
+
+__all__ = ["main", "build", "BuildReport", "EXIT_CODES"]
+
+EXIT_OK = 0
+EXIT_INVALID = 1
+EXIT_USAGE = 2
+EXIT_SPEC = 3
+EXIT_LIBRARY = 4
+EXIT_MISSING_EXTRA = 5
+EXIT_INTERRUPTED = 130
+EXIT_CODES = {
+    "ok": EXIT_OK,
+    "invalid": EXIT_INVALID,
+    "usage": EXIT_USAGE,
+    "spec": EXIT_SPEC,
+    "library": EXIT_LIBRARY,
+    "missing-extra": EXIT_MISSING_EXTRA,
+    "interrupted": EXIT_INTERRUPTED,
+}
+PARTS_SUFFIX = ".parts"
+
+
+@dataclass(frozen=True)
+class BuildReport:
+    """What one build run did.
+
+    Attributes
+    ----------
+    path : Path
+    entries : int
+        Grid entries in the library.
+    heldout : int
+        Held-out points.
+    solved : int
+        Points (grid and held-out) solved by this run; the rest came from finished shards.
+    resumed_shards : int
+    wall_time : float
+        s.
+    up_to_date : bool
+        The output already held a complete library of this spec; nothing was done.
+    """
+
+    path: Path
+    entries: int
+    heldout: int
+    solved: int
+    resumed_shards: int
+    wall_time: float
+    up_to_date: bool = False
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        print("progress bar needs tqdm: pip install 'hopper-trajlib[progress]'", file=sys.stderr)
+        return None
+    return tqdm(
+        total=total, initial=initial, unit="entry", desc="stance solves", dynamic_ncols=True
+    )
+
+
+def _up_to_date(out: Path, spec: GridSpec) -> bool:
+    try:
+        lib = read_library(out, verify=False)
+    except (LibraryError, OSError):
+        return False
+    return spec_digest(lib.grid_spec) == spec.sha256
+
+
+def build(
+    spec: GridSpec,
+    out: str | os.PathLike,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: bool = False,
+    restart: bool = False,
+    force: bool = False,
+    keep_parts: bool = False,
+) -> BuildReport:
+    """Build (or resume building) the library of ``spec`` at ``out``.
+
+    Parameters
+    ----------
+    spec : GridSpec
+    out : path-like
+        Output file; replaced atomically, and only by a complete library.
+    workers : int
+        Local worker processes (1: in this process).
+    scheduler : str, optional
+        Dask distributed scheduler address; overrides ``workers``.
+    progress : bool
+        Show a tqdm progress bar (rate and ETA).
+    restart : bool
+        Discard finished shards of an earlier run.
+    force : bool
+        Rebuild even if ``out`` already holds a complete library of this spec.
+    keep_parts : bool
+        Keep the work directory of shard files after publishing.
+
+    Returns
+    -------
+    BuildReport
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    parts = out.with_name(out.name + PARTS_SUFFIX)
+    grid_tasks, held_tasks = plan_grid(spec), plan_heldout(spec)
+    tasks = grid_tasks + held_tasks
+    n_grid = sum(t.ids.size for t in grid_tasks)
+    n_held = sum(t.ids.size for t in held_tasks)
+    if not force and not restart and out.exists() and _up_to_date(out, spec):
+        return BuildReport(out, n_grid, n_held, 0, 0, time.perf_counter() - t0, up_to_date=True)
+    if restart and parts.exists():
+        shutil.rmtree(parts)
+    store = ShardStore(parts, spec)
+    results: dict[str, dict] = {}
+    for t in tasks:
+        r = store.load(t)
+        if r is not None:
+            results[t.name] = r
+    todo = [t for t in tasks if t.name not in results]
+    resumed = len(results)
+    done_points = sum(t.ids.size for t in tasks if t.name in results)
+    stream = run_shards(spec, todo, workers=workers, scheduler=scheduler)
+    bar = _progress(n_grid + n_held, done_points, progress)
+    solved = 0
+    try:
+        for task, result in stream:
+            store.save(task, result)
+            results[task.name] = result
+            solved += task.ids.size
+            if bar is not None:
+                bar.update(task.ids.size)
+    finally:
+        if bar is not None:
+            bar.close()
+        close = getattr(stream, "close", None)
+        if close is not None:
+            close()
+    lib = build_library_object(spec, [(t, results[t.name]) for t in tasks])
+    write_library(out, lib)
+    if not keep_parts:
+        shutil.rmtree(parts, ignore_errors=True)
+    return BuildReport(out, n_grid, n_held, solved, resumed, time.perf_counter() - t0)
+
+
+# --- CLI ------------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hopper-library", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    b = sub.add_parser("build", help="build or resume a library")
+    b.add_argument("spec", nargs="?", default="default", help="TOML grid spec or preset name")
+    b.add_argument("--out", "-o", required=True, type=Path, help="output HDF5 file")
+    b.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    b.add_argument("--workers", "-j", type=int, default=os.cpu_count() or 1, help="local processes")
+    b.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler address")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--restart", action="store_true", help="discard shards of an earlier run")
+    b.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    b.add_argument("--keep-parts", action="store_true", help="keep the shard files")
+    v = sub.add_parser("validate", help="check a library file; non-zero exit on any problem")
+    v.add_argument("path", type=Path)
+    v.add_argument("--min-converged", type=float, default=0.9, help="fraction, default 0.9")
+    v.add_argument("--max-residual", type=float, default=None, help="default: the solver tol")
+    v.add_argument("--json", action="store_true", help="print the report as JSON")
+    s = sub.add_parser("spec", help="print the normalised grid spec as JSON")
+    s.add_argument("spec", nargs="?", default="default")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    return ap
+
+
+def _validate(args) -> int:
+    rep = validate_library(
+        args.path, min_converged=args.min_converged, max_residual=args.max_residual
+    )
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "path": rep.path,
+                    "ok": rep.ok,
+                    "problems": list(rep.problems),
+                    "summary": rep.summary,
+                },
+                indent=1,
+            )
+        )
+    else:
+        for k, val in rep.summary.items():
+            print(f"{k}: {val}")
+        for p in rep.problems:
+            print(f"PROBLEM: {p}", file=sys.stderr)
+        print(f"{rep.path}: {'OK' if rep.ok else f'{len(rep.problems)} problem(s)'}")
+    return EXIT_OK if rep.ok else EXIT_INVALID
+
+
+def _build(args) -> int:
+    spec = load_spec(args.spec, args.overrides)
+    if args.workers < 1:
+        raise GridSpecError(f"`--workers` must be >= 1, but got {args.workers}.")
+    progress = not args.no_progress and sys.stderr.isatty()
+    rep = build(
+        spec,
+        args.out,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=progress,
+        restart=args.restart,
+        force=args.force,
+        keep_parts=args.keep_parts,
+    )
+    if rep.up_to_date:
+        print(f"{rep.path}: already a complete library of this spec (use --force to rebuild)")
+        return EXIT_OK
+    rate = rep.solved / rep.wall_time if rep.wall_time > 0 else float("nan")
+    print(
+        f"{rep.path}: {rep.entries} entries + {rep.heldout} held-out points; solved {rep.solved} "
+        f"in {rep.wall_time:.1f} s ({rate:.1f}/s), {rep.resumed_shards} shards resumed"
+    )
+    summary = validate_library(rep.path).summary
+    print(
+        f"converged {summary.get('converged')}/{summary.get('entries')}, "
+        f"feasible {summary.get('feasible')}, worst residual {summary.get('worst_residual')}"
+    )
+    return EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``hopper-library``; returns the exit code."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "validate":
+            return _validate(args)
+        if args.command == "spec":
+            print(json.dumps(load_spec(args.spec, args.overrides).to_dict(), indent=1))
+            return EXIT_OK
+        return _build(args)
+    except (GridSpecError, WorkDirError) as exc:
+        print(f"hopper-library: {exc}", file=sys.stderr)
+        return EXIT_SPEC
+    except MissingExtraError as exc:
+        print(f"hopper-library: {exc}", file=sys.stderr)
+        return EXIT_MISSING_EXTRA
+    except (LibraryError, OSError) as exc:
+        print(f"hopper-library: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_LIBRARY
+    except KeyboardInterrupt:
+        print(
+            "hopper-library: interrupted; finished shards are kept, rerun to resume",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,498 @@
+"""Grid specification of a library build: a TOML file plus ``--set`` overrides.
+
+Every input of the stance problem is either an axis (a range and count, or explicit
+values, with units) or a constant. The spec also names the model parameters, the cost,
+the boundary-condition convention, the attitude option, the solver options, the number of
+normalised-time samples, the shard size and the held-out check. Unknown keys are errors:
+a misspelled key never silently becomes a default.
+
+Example (the embedded default is ``jobs/presets/default.toml``)::
+
+    name = "default"
+    [problem]
+    convention = "consistent"
+    attitude = false
+    [cost]
+    rho_u = 1e4
+    [axes.gamma]
+    units = "rad"
+    start = 0.06
+    stop = 0.12
+    count = 5
+    [constants]
+    gait_dx = 0.4
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trajlib import (
+    CONVENTIONS,
+    AttitudeTarget,
+    ConventionError,
+    GaitTarget,
+    HopperParams,
+    IllPosedProblemError,
+    SolverOptions,
+    StanceCost,
+    StanceProblem,
+    TouchdownState,
+    TrajlibError,
+    stance_boundary,
+)
+from trajlib.library import DEFAULT_TIME_SAMPLES
+
+__all__ = [
+    "GridSpecError",
+    "InputSpec",
+    "INPUTS",
+    "AxisSpec",
+    "HeldoutSpec",
+    "GridSpec",
+    "load_spec",
+    "spec_digest",
+    "parse_spec",
+    "apply_overrides",
+    "preset_path",
+    "PRESETS",
+    "DEFAULT_SHARD_SIZE",
+]
+
+DEFAULT_SHARD_SIZE = 16  # grid points per shard: each shard has one cold start
+DEFAULT_HELDOUT_RANDOM = 64  # random held-out points
+DEFAULT_HELDOUT_SEED = 20240501
+DEFAULT_SAFETY_FACTOR = 2.0  # held-out estimate = this × the largest error seen in a cell
+PRESETS = ("default", "large")
+
+
+class GridSpecError(TrajlibError, ValueError):
+    """A grid specification is invalid; the message names the key and the bad value."""
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """One input of the stance problem that a grid can vary.
+
+    Attributes
+    ----------
+    units : str
+    description : str
+    default : float or None
+        Value when neither an axis nor a constant; ``None`` means 'must be given' (or,
+        for ``T``, a free final time).
+    """
+
+    units: str
+    description: str
+    default: float | None = None
+
+
+INPUTS: dict[str, InputSpec] = {
+    "gamma": InputSpec("rad", "leg angle from the vertical at touchdown"),
+    "dx": InputSpec("m/s", "forward CoM speed at touchdown"),
+    "dl": InputSpec("m/s", "leg-length rate at touchdown (< 0); give this or dy"),
+    "dy": InputSpec("m/s", "vertical CoM speed at touchdown (< 0); give this or dl"),
+    "gait_dx": InputSpec("m/s", "liftoff target: forward speed", GaitTarget().dx),
+    "gait_apex": InputSpec("m", "liftoff target: apex height of the CoM", GaitTarget().apex),
+    "T": InputSpec("s", "fixed stance duration; absent means a free final time"),
+    "psi_T": InputSpec("rad", "attitude target: body angle at liftoff relative to touchdown", 0.0),
+    "dpsi_T": InputSpec("rad/s", "attitude target: body rate at liftoff", 0.0),
+    "dpsi0": InputSpec("rad/s", "body rate at touchdown", 0.0),
+}
+_TOP_KEYS = {
+    "name",
+    "description",
+    "problem",
+    "params",
+    "cost",
+    "solver",
+    "axes",
+    "constants",
+    "library",
+    "heldout",
+}
+_SECTION_KEYS = {
+    "problem": {"convention", "attitude"},
+    "params": {f.name for f in fields(HopperParams)},
+    "cost": {f.name for f in fields(StanceCost)},
+    "solver": {f.name for f in fields(SolverOptions)},
+    "library": {"time_samples", "shard_size"},
+    "heldout": {"random_points", "seed", "safety_factor", "midpoints"},
+}
+_AXIS_KEYS = {"units", "start", "stop", "count", "values"}
+
+
+@dataclass(frozen=True)
+class AxisSpec:
+    """A grid axis: a problem input and its strictly increasing values in its units."""
+
+    name: str
+    values: tuple[float, ...]
+    units: str
+
+    @property
+    def description(self) -> str:
+        return INPUTS[self.name].description
+
+
+@dataclass(frozen=True)
+class HeldoutSpec:
+    """Held-out accuracy check.
+
+    Attributes
+    ----------
+    midpoints : bool
+        Solve every cell midpoint.
+    random_points : int
+        Number of uniformly random points in the grid box.
+    seed : int
+    safety_factor : float
+        The per-cell estimate is this times the largest error seen in the cell.
+    """
+
+    midpoints: bool = True
+    random_points: int = DEFAULT_HELDOUT_RANDOM
+    seed: int = DEFAULT_HELDOUT_SEED
+    safety_factor: float = DEFAULT_SAFETY_FACTOR
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A validated, normalised grid specification (picklable; sent to every worker)."""
+
+    name: str
+    description: str
+    axes: tuple[AxisSpec, ...]
+    constants: tuple[tuple[str, float], ...]
+    params: HopperParams
+    cost: StanceCost
+    convention: str
+    attitude: bool
+    solver: SolverOptions
+    time_samples: int
+    shard_size: int
+    heldout: HeldoutSpec
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(a.values) for a in self.axes)
+
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.axes)
+
+    @property
+    def constants_dict(self) -> dict[str, float]:
+        return dict(self.constants)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Canonical JSON-able form (also what the library stores as ``grid_spec``)."""
+        h = self.heldout
+        return {
+            "name": self.name,
+            "description": self.description,
+            "problem": {"convention": self.convention, "attitude": self.attitude},
+            "params": self.params.to_dict(),
+            "cost": {f.name: getattr(self.cost, f.name) for f in fields(StanceCost)},
+            "solver": {f.name: getattr(self.solver, f.name) for f in fields(SolverOptions)},
+            "axes": {a.name: {"units": a.units, "values": list(a.values)} for a in self.axes},
+            "constants": self.constants_dict,
+            "library": {"time_samples": self.time_samples, "shard_size": self.shard_size},
+            "heldout": {
+                "midpoints": h.midpoints,
+                "random_points": h.random_points,
+                "seed": h.seed,
+                "safety_factor": h.safety_factor,
+            },
+        }
+
+    @property
+    def sha256(self) -> str:
+        """Hash of everything that determines the data (not the name or description)."""
+        return spec_digest(self.to_dict())
+
+    def inputs(self, point: np.ndarray) -> dict[str, float]:
+        """All problem inputs at one grid point ``point`` (d,) in axis order."""
+        out = {k: v.default for k, v in INPUTS.items() if v.default is not None}
+        out.update(self.constants_dict)
+        out.update({a.name: float(x) for a, x in zip(self.axes, point, strict=True)})
+        return out
+
+    def problem(self, point: np.ndarray) -> StanceProblem:
+        """The stance problem at one point.
+
+        Raises
+        ------
+        trajlib.ParameterError
+            If the inputs at this point are not a valid problem (e.g. ẏ ≥ 0).
+        """
+        v = self.inputs(point)
+        gamma, dx = v["gamma"], v["dx"]
+        if "dl" in v:
+            # l̇ = −ẋ sin γ + ẏ cos γ at l = l0 (trajlib.coords).
+            dy = (v["dl"] + dx * math.sin(gamma)) / math.cos(gamma)
+        else:
+            dy = v["dy"]
+        gait = GaitTarget(dx=v["gait_dx"], apex=v["gait_apex"])
+        boundary = stance_boundary(
+            TouchdownState(gamma, dx, dy), self.params, gait, self.convention
+        )
+        attitude = AttitudeTarget(v["psi_T"], v["dpsi_T"]) if self.attitude else None
+        return StanceProblem(
+            boundary, self.params, self.cost, T=v.get("T"), attitude=attitude, dpsi0=v["dpsi0"]
+        )
+
+
+def spec_digest(spec_dict: dict[str, Any]) -> str:
+    """SHA-256 of a :meth:`GridSpec.to_dict` result, ignoring its name and description."""
+    d = {k: v for k, v in spec_dict.items() if k not in ("name", "description")}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+# --- parsing -------------------------------------------------------------------------------
+
+
+def preset_path(name: str) -> Path:
+    """Path of a preset shipped in ``jobs/presets``."""
+    if name not in PRESETS:
+        raise GridSpecError(f"unknown preset {name!r}; presets are {PRESETS}.")
+    return Path(str(resources.files("jobs") / "presets" / f"{name}.toml"))
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``KEY.PATH=VALUE`` overrides (VALUE in TOML syntax, else a string) to a raw spec.
+
+    Examples: ``cost.rho_u=1e3``, ``axes.gamma.count=3``, ``axes.dx.values=[0.3, 0.4]``,
+    ``constants.gait_apex=0.9``. Setting ``axes.NAME=false`` removes an axis.
+    """
+    out = copy.deepcopy(raw)
+    for item in overrides:
+        if "=" not in item:
+            raise GridSpecError(f"override {item!r} is expected to look like KEY.PATH=VALUE.")
+        key, _, text = item.partition("=")
+        parts = key.strip().split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise GridSpecError(f"override {item!r}: `{p}` is not a table.")
+        value = _parse_value(text.strip())
+        if parts[0] == "axes" and len(parts) == 2 and value is False:
+            node.pop(parts[-1], None)
+            continue
+        if parts[0] == "axes" and len(parts) == 3 and parts[2] in ("start", "stop", "count"):
+            node.pop("values", None)
+        if parts[0] == "axes" and len(parts) == 3 and parts[2] == "values":
+            for k in ("start", "stop", "count"):
+                node.pop(k, None)
+        node[parts[-1]] = value
+    return out
+
+
+def _table(raw: dict, key: str) -> dict:
+    v = raw.get(key, {})
+    if not isinstance(v, dict):
+        raise GridSpecError(f"`{key}` is expected to be a table, but got {v!r}.")
+    unknown = set(v) - _SECTION_KEYS.get(key, set(v))
+    if unknown:
+        raise GridSpecError(
+            f"`{key}` has unknown keys {sorted(unknown)}; allowed: {sorted(_SECTION_KEYS[key])}."
+        )
+    return v
+
+
+def _axis(name: str, raw: Any) -> AxisSpec:
+    if name not in INPUTS:
+        raise GridSpecError(
+            f"`axes.{name}` is not a stance-problem input; inputs are {sorted(INPUTS)}."
+        )
+    if not isinstance(raw, dict):
+        raise GridSpecError(f"`axes.{name}` is expected to be a table, but got {raw!r}.")
+    unknown = set(raw) - _AXIS_KEYS
+    if unknown:
+        raise GridSpecError(f"`axes.{name}` has unknown keys {sorted(unknown)}.")
+    units = raw.get("units")
+    if units != INPUTS[name].units:
+        raise GridSpecError(
+            f"`axes.{name}.units` is expected to be {INPUTS[name].units!r}, but got {units!r}."
+        )
+    if "values" in raw:
+        if {"start", "stop", "count"} & set(raw):
+            raise GridSpecError(f"`axes.{name}` gives both `values` and a range.")
+        values = raw["values"]
+    else:
+        try:
+            start, stop, count = float(raw["start"]), float(raw["stop"]), raw["count"]
+        except KeyError as exc:
+            raise GridSpecError(
+                f"`axes.{name}` needs `values`, or `start`, `stop` and `count` (missing {exc})."
+            ) from None
+        if not isinstance(count, int) or isinstance(count, bool):
+            raise GridSpecError(
+                f"`axes.{name}.count` is expected to be an integer, but got {count!r}."
+            )
+        values = np.linspace(start, stop, count).tolist()
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise GridSpecError(f"`axes.{name}.values` must be numbers, but got {values!r}.") from None
+    if arr.ndim != 1 or arr.size < 2:
+        raise GridSpecError(
+            f"`axes.{name}` is expected to have 2 or more values, but has {arr.size}; "
+            "use a constant instead."
+        )
+    if not np.all(np.isfinite(arr)) or np.any(np.diff(arr) <= 0):
+        raise GridSpecError(
+            f"`axes.{name}` values must be finite and strictly increasing, but got {arr.tolist()}."
+        )
+    return AxisSpec(name, tuple(float(x) for x in arr), units)
+
+
+def _build(cls, raw: dict, key: str):
+    try:
+        return cls(**raw)
+    except TrajlibError as exc:
+        raise GridSpecError(f"`{key}`: {exc}") from exc
+    except TypeError as exc:
+        raise GridSpecError(f"`{key}`: {exc}") from exc
+
+
+def parse_spec(raw: dict[str, Any]) -> GridSpec:
+    """Validate a raw (TOML-decoded) spec into a :class:`GridSpec`.
+
+    Raises
+    ------
+    GridSpecError
+    """
+    unknown = set(raw) - _TOP_KEYS
+    if unknown:
+        raise GridSpecError(
+            f"unknown top-level keys {sorted(unknown)}; allowed: {sorted(_TOP_KEYS)}."
+        )
+    problem = _table(raw, "problem")
+    convention = problem.get("convention", "consistent")
+    if convention not in CONVENTIONS:
+        raise GridSpecError(
+            f"`problem.convention` must be one of {CONVENTIONS}, but got {convention!r}."
+        )
+    attitude = problem.get("attitude", False)
+    if not isinstance(attitude, bool):
+        raise GridSpecError(
+            f"`problem.attitude` is expected to be true or false, but got {attitude!r}."
+        )
+    params = _build(HopperParams, _table(raw, "params"), "params")
+    cost = _build(StanceCost, _table(raw, "cost"), "cost")
+    solver = _build(SolverOptions, _table(raw, "solver"), "solver")
+    axes_raw = raw.get("axes", {})
+    if not isinstance(axes_raw, dict) or not axes_raw:
+        raise GridSpecError("`axes` is expected to be a table with at least one axis.")
+    axes = tuple(_axis(n, v) for n, v in axes_raw.items())
+    consts_raw = raw.get("constants", {})
+    if not isinstance(consts_raw, dict):
+        raise GridSpecError(f"`constants` is expected to be a table, but got {consts_raw!r}.")
+    constants = {}
+    for k, v in consts_raw.items():
+        if k not in INPUTS:
+            raise GridSpecError(
+                f"`constants.{k}` is not a stance-problem input; inputs are {sorted(INPUTS)}."
+            )
+        if k in axes_raw:
+            raise GridSpecError(f"`{k}` is both an axis and a constant.")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise GridSpecError(
+                f"`constants.{k}` is expected to be a finite number, but got {v!r}."
+            )
+        constants[k] = float(v)
+    given = set(constants) | set(axes_raw)
+    for k in ("gamma", "dx"):
+        if k not in given:
+            raise GridSpecError(f"`{k}` must be an axis or a constant.")
+    if ("dl" in given) == ("dy" in given):
+        raise GridSpecError("exactly one of `dl` and `dy` must be an axis or a constant.")
+    if not attitude and ({"psi_T", "dpsi_T"} & given):
+        raise GridSpecError("`psi_T` and `dpsi_T` need `problem.attitude = true`.")
+    lib = _table(raw, "library")
+    ts, ss = (
+        lib.get("time_samples", DEFAULT_TIME_SAMPLES),
+        lib.get("shard_size", DEFAULT_SHARD_SIZE),
+    )
+    for key, v, lo in (("library.time_samples", ts, 2), ("library.shard_size", ss, 1)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            raise GridSpecError(f"`{key}` is expected to be an integer >= {lo}, but got {v!r}.")
+    ho = _table(raw, "heldout")
+    try:
+        heldout = HeldoutSpec(
+            midpoints=bool(ho.get("midpoints", True)),
+            random_points=int(ho.get("random_points", DEFAULT_HELDOUT_RANDOM)),
+            seed=int(ho.get("seed", DEFAULT_HELDOUT_SEED)),
+            safety_factor=float(ho.get("safety_factor", DEFAULT_SAFETY_FACTOR)),
+        )
+    except (TypeError, ValueError) as exc:
+        raise GridSpecError(f"`heldout`: {exc}") from None
+    if heldout.random_points < 0 or not heldout.safety_factor >= 1:
+        raise GridSpecError(
+            f"`heldout` needs random_points >= 0 and safety_factor >= 1, but got {ho!r}."
+        )
+    name, desc = raw.get("name", "unnamed"), raw.get("description", "")
+    if not isinstance(name, str) or not isinstance(desc, str):
+        raise GridSpecError("`name` and `description` must be strings.")
+    spec = GridSpec(
+        name=name,
+        description=desc,
+        axes=axes,
+        constants=tuple(sorted(constants.items())),
+        params=params,
+        cost=cost,
+        convention=convention,
+        attitude=attitude,
+        solver=solver,
+        time_samples=ts,
+        shard_size=ss,
+        heldout=heldout,
+    )
+    # Fail now, not in a worker, if the spec cannot make a well-posed problem at all (a
+    # per-point failure, e.g. an upward touchdown velocity, is only recorded later).
+    try:
+        spec.problem(np.array([a.values[0] for a in axes]))
+    except (IllPosedProblemError, ConventionError) as exc:
+        raise GridSpecError(f"the spec does not define a valid stance problem: {exc}") from exc
+    except TrajlibError:
+        pass
+    return spec
+
+
+def load_spec(source: str | Path | None = None, overrides: list[str] | None = None) -> GridSpec:
+    """Read a spec from a TOML file or a preset name (default: the ``default`` preset).
+
+    Raises
+    ------
+    GridSpecError
+        For a missing file, bad TOML or an invalid spec.
+    """
+    source = "default" if source is None else source
+    path = preset_path(str(source)) if str(source) in PRESETS else Path(source)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise GridSpecError(f"no grid spec at {str(path)!r} (presets: {PRESETS}).") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise GridSpecError(f"{str(path)!r} is not valid TOML: {exc}") from None
+    return parse_spec(apply_overrides(raw, overrides or []))

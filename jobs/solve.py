@@ -1,0 +1,124 @@
+"""The worker: solve one shard with continuation. A pure function of (spec, task).
+
+Runs in a worker process (local pool or Dask) and returns arrays; it never writes files,
+so a task that runs twice is harmless. Every point becomes a record: a solve that raises
+or runs past its wall-clock limit is a failed entry with its status and message, and its
+samples are NaN.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from trajlib import SampledBackend, SolveStatus, Trajectory, phase_inputs, solve_stance
+from trajlib.feasibility import feasibility
+from trajlib.library import BRANCH_CODES, FLAT_ORDERS, MARGIN_NAMES, MESSAGE_BYTES, RECORD_FIELDS
+
+from .grid import GridSpec
+from .shards import ShardTask
+
+__all__ = ["solve_shard", "samples_of", "empty_result"]
+
+
+def empty_result(n: int, n_samples: int) -> dict[str, np.ndarray]:
+    """Result arrays of a shard of ``n`` points, initialised as failed entries."""
+    out = {}
+    for name, (dtype, _, _) in RECORD_FIELDS.items():
+        out[name] = np.full(n, np.nan) if dtype.startswith("f") else np.zeros(n, dtype=dtype)
+    out["status"][:] = SolveStatus.ERROR
+    out["warm_from"][:] = -1
+    out["flat"] = np.full((n, 2, FLAT_ORDERS, n_samples), np.nan)
+    out["psi"] = np.full((n, 3, n_samples), np.nan)
+    return out
+
+
+def samples_of(traj: Trajectory, s: np.ndarray, dpsi0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Library samples of a trajectory at normalised times ``s``.
+
+    Returns
+    -------
+    flat : ndarray, shape (2, 4, N)
+        d^k/ds^k of [l, γ], k = 0..3.
+    psi : ndarray, shape (3, N)
+        ψ − ψ0 − ψ̇0·T·s, dψ/ds − ψ̇0·T, d²ψ/ds² (rad), with ψ̈ = −(m/I_b)·u2.
+    """
+    T, p = traj.duration, traj.params
+    flat = traj.backend.flat(s)
+    att = traj.backend.attitude(s)
+    d = flat / T ** np.arange(FLAT_ORDERS)[None, :, None]
+    Y = np.concatenate([d[:, 0], d[:, 1], d[:, 2]])
+    _, u2 = phase_inputs("stance", Y, p)
+    rate0 = dpsi0 * T
+    psi = np.stack([att[0] - rate0 * s, att[1] - rate0, -p.m / p.I_b * u2 * T**2])
+    return flat, psi
+
+
+def _message(text: str) -> bytes:
+    return str(text).encode("ascii", "replace")[:MESSAGE_BYTES]
+
+
+def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
+    """Solve a shard's points in order, each warm-started from the last converged one.
+
+    The first point (and any point after a failure with no converged predecessor) starts
+    from the closed form. If a warm-started solve fails for a reason other than its time
+    limit, it is retried once from the closed form.
+
+    Parameters
+    ----------
+    spec : GridSpec
+    task : ShardTask
+
+    Returns
+    -------
+    dict of str to ndarray
+        The record fields of :data:`trajlib.library.RECORD_FIELDS`, each of shape (n,),
+        plus ``flat`` (n, 2, 4, N) and ``psi`` (n, 3, N), NaN where not converged.
+    """
+    s = np.linspace(0.0, 1.0, spec.time_samples)
+    out = empty_result(task.ids.size, s.size)
+    warm, warm_id = None, -1
+    for i, (pid, x) in enumerate(zip(task.ids, task.points, strict=True)):
+        t0 = time.perf_counter()
+        try:
+            problem = spec.problem(x)
+            used = warm_id if warm is not None else -1
+            sol = solve_stance(problem, spec.solver, warm_start=warm)
+            if not sol.success and warm is not None and sol.status != SolveStatus.TIMEOUT:
+                sol = solve_stance(problem, spec.solver)
+                used = -1
+            status, message = sol.status, sol.message
+            if sol.success:
+                flat, psi = samples_of(sol.trajectory, s, problem.dpsi0)
+                if np.all(np.isfinite(flat)) and np.all(np.isfinite(psi)):
+                    T = sol.duration
+                    rate0 = problem.dpsi0 * T
+                    psi_abs = np.stack([psi[0] + rate0 * s, psi[1] + rate0, psi[2]])
+                    stored = Trajectory(
+                        SampledBackend(s, flat[:, :3], psi_abs), T, problem.params, "stance"
+                    )
+                    rep = feasibility(stored)
+                    out["flat"][i], out["psi"][i] = flat, psi
+                    for m in MARGIN_NAMES:
+                        out[f"margin_{m}"][i] = rep.margins[m]
+                    out["feasible"][i] = int(rep.feasible)
+                    out["cost"][i] = sol.cost
+                else:
+                    status, message = SolveStatus.NONFINITE, "samples contain non-finite values"
+            out["max_residual"][i] = sol.max_residual
+            out["bc_residual"][i] = sol.bc_residual
+            out["duration"][i] = sol.duration
+            out["iterations"][i] = sol.iterations
+            out["branch"][i] = BRANCH_CODES.get(sol.branch, 0)
+            out["n_nodes"][i] = sol.n_nodes
+            out["warm_from"][i] = used
+        except Exception as exc:  # noqa: BLE001 - a solve that raises is a recorded failure
+            status, message = SolveStatus.ERROR, f"{type(exc).__name__}: {exc}"
+        out["status"][i] = int(status)
+        out["message"][i] = _message(message)
+        out["solve_time"][i] = time.perf_counter() - t0
+        if status == SolveStatus.CONVERGED:
+            warm, warm_id = sol, int(pid)
+    return out
