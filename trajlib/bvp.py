@@ -26,7 +26,6 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.integrate import solve_bvp, solve_ivp
-from scipy.optimize import brentq
 
 from .boundary import StanceBoundary, nominal_touchdown, stance_boundary
 from .collocation import DEGREES, ChebyshevInterpolant, cgl_nodes, solve_collocation
@@ -384,25 +383,58 @@ def min_jerk_cost(boundary: StanceBoundary, T, weights) -> np.ndarray:
     return per @ np.asarray(weights)
 
 
-def optimal_free_time(
-    boundary: StanceBoundary, rho_t: float, weights, bracket=(1e-3, 50.0)
-) -> float:
-    """T* of the pure min-jerk free-time problem: −dJ*/dT = ρ_t, s.
+def jerk_cost_polynomial(boundary: StanceBoundary, weights) -> np.ndarray:
+    """Coefficients p_0..p_4 (ascending) with J*(T) = (Σ_i p_i T^i) / T⁵, for ρ_u = 0.
 
-    J*(T) is a sum of negative powers of T for fixed boundary states, so −dJ*/dT falls
-    monotonically through ρ_t once; found by Brent's method on the analytic J*.
+    In normalised time the quintic's coefficients are quadratic in T (velocities scale by
+    T, accelerations by T²), so T⁵·J* is an exact quartic in T.
+    """
+    total = np.zeros(5)
+    start, end = boundary.start.reshape(3, 2), boundary.end.reshape(3, 2)
+    for i, w in enumerate(np.asarray(weights, dtype=float)):
+        (p0, v0, a0), (p1, v1, a1) = start[:, i], end[:, i]
+        d = p1 - p0
+        c3 = np.array([10 * d, -6 * v0 - 4 * v1, -(3 * a0 - a1) / 2])
+        c4 = np.array([-15 * d, 8 * v0 + 7 * v1, (3 * a0 - 2 * a1) / 2])
+        c5 = np.array([6 * d, -3 * (v0 + v1), -(a0 - a1) / 2])
+        A, B, C = 6 * c3, 24 * c4, 60 * c5
+
+        def mul(x, y):
+            out = np.zeros(5)
+            prod = np.convolve(x, y)  # ascending coefficients, no trimming
+            out[: prod.size] = prod
+            return out
+
+        integral = (
+            mul(A, A) + mul(A, B) + (mul(B, B) + 2 * mul(A, C)) / 3 + mul(B, C) / 2 + mul(C, C) / 5
+        )
+        total += w * integral
+    return total
+
+
+def optimal_free_time(boundary: StanceBoundary, rho_t: float, weights) -> float:
+    """T* of the pure min-jerk free-time problem, s: the minimiser of J*(T) + ρ_t·T.
+
+    With T⁵J* = Σ p_i T^i (:func:`jerk_cost_polynomial`), stationarity −dJ*/dT = ρ_t is
+    the sextic ρ_t T⁶ + Σ (i − 5) p_i T^i = 0; T* is its positive real root of least total
+    cost.
+
+    Raises
+    ------
+    IllPosedProblemError
+        If no positive stationary point exists.
     """
     rho_t = check_positive("rho_t", rho_t)
-
-    def excess(T):
-        h = 1e-6 * T
-        return (
-            -(min_jerk_cost(boundary, T + h, weights) - min_jerk_cost(boundary, T - h, weights))
-            / (2 * h)
-            - rho_t
-        )
-
-    return float(brentq(excess, *bracket, xtol=1e-14, rtol=1e-12))
+    p = jerk_cost_polynomial(boundary, weights)
+    q = np.zeros(7)
+    q[:5] = (np.arange(5) - 5) * p
+    q[6] = rho_t
+    roots = np.polynomial.polynomial.polyroots(q)
+    real = roots.real[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)]
+    if real.size == 0:
+        raise IllPosedProblemError("cost.rho_t", rho_t, "admits no finite stationary stance time")
+    total = np.polynomial.polynomial.polyval(real, p) / real**5 + rho_t * real
+    return float(real[np.argmin(total)])
 
 
 def passive_stance_time(boundary: StanceBoundary, params: HopperParams) -> float:

@@ -1,0 +1,105 @@
+"""Median solve times of the stance and flight problems, and closed-form throughput.
+
+Run: ``python bench/bench_solver.py [--repeats N]``. Prints medians over repeats and the
+ratio of each collocation solve to solve_bvp on the same problem in the same run (this
+machine is noisy, so only same-run ratios compare).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from dataclasses import replace
+
+import numpy as np
+
+import trajlib as tl
+
+TOL = 1e-6
+RHO_U = 1e4  # 1/s², the library's default effort weight
+CLOSED_FORM_SETS = 1_000_000
+
+
+def median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def stance_cases(params, boundary):
+    att = tl.AttitudeTarget(psi_T=-0.002, dpsi_T=0.0)
+    for free in (False, True):
+        for rho_u in (0.0, RHO_U):
+            for attitude in (None, att):
+                T = None if free else 0.26
+                yield (
+                    f"stance {'free' if free else 'fixed'} T, rho_u={rho_u:g}"
+                    f"{', attitude' if attitude else ''}",
+                    tl.StanceProblem(
+                        boundary, params, tl.StanceCost(rho_u=rho_u), T=T, attitude=attitude
+                    ),
+                )
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args(argv)
+    params = tl.HopperParams()
+    boundary = tl.stance_boundary(tl.nominal_touchdown(params), params)
+    tl.default_rho_t(params)  # warm the cache
+    colloc = tl.SolverOptions(tol=TOL)
+    scipy_bvp = tl.SolverOptions(tol=TOL, method="solve_bvp")
+    print(f"tol {TOL:g}, medians of {args.repeats} repeats (ms)")
+    print(f"{'problem':48s} {'collocation':>12s} {'solve_bvp':>10s} {'ratio':>7s}")
+    for name, pr in stance_cases(params, boundary):
+        a = tl.solve_stance(pr, colloc)
+        if not a.success:
+            print(f"{name:48s} FAILED: {a.message}")
+            continue
+        t_c = median_time(lambda pr=pr: tl.solve_stance(pr, colloc), args.repeats)
+        t_b = median_time(lambda pr=pr: tl.solve_stance(pr, scipy_bvp), max(3, args.repeats // 2))
+        method = "collocation" if pr.attitude is None else "solve_bvp*"
+        print(
+            f"{name:48s} {1e3 * t_c:10.1f}{'*' if method != 'collocation' else ' '}  {1e3 * t_b:10.1f} {t_b / t_c:7.1f}"
+        )
+    # Warm start: a neighbouring touchdown, as in the library's in-shard continuation.
+    pr = tl.StanceProblem(boundary, params, tl.StanceCost(rho_u=RHO_U))
+    seed = tl.solve_stance(pr, colloc)
+    near = replace(pr, boundary=tl.stance_boundary(tl.TouchdownState(0.095, 0.42, -2.45), params))
+    t_w = median_time(lambda: tl.solve_stance(near, colloc, warm_start=seed), args.repeats)
+    t_cold = median_time(lambda: tl.solve_stance(near, colloc), args.repeats)
+    print(
+        f"{'stance free T, rho_u=1e4, warm-started':48s} {1e3 * t_w:10.1f}   (cold {1e3 * t_cold:.1f}, ratio {t_cold / t_w:.1f})"
+    )
+    # Flight: the paper's 6-ODE BVP against the closed form.
+    lo = tl.LiftoffState(gamma=-0.089, dgamma=-0.364, dx=0.4, dy=2.43)
+    plan = tl.plan_flight(lo, 0.089, params)
+    start, end = [lo.gamma, lo.dgamma, 0.0], [0.089, plan.dgamma_td, 0.0]
+    t_fb = median_time(
+        lambda: tl.solve_flight_bvp(start, end, plan.duration, tol=TOL), args.repeats
+    )
+    t_fc = median_time(lambda: tl.plan_flight(lo, 0.089, params), args.repeats)
+    print(
+        f"{'flight: solve_bvp / closed-form plan_flight':48s} {1e3 * t_fb:10.2f}   {1e3 * t_fc:10.3f} {t_fb / t_fc:7.1f}"
+    )
+    # Vectorised closed form.
+    rng = np.random.default_rng(0)
+    start = rng.normal(size=(3, CLOSED_FORM_SETS))
+    end = rng.normal(size=(3, CLOSED_FORM_SETS))
+    T = rng.uniform(0.1, 0.5, CLOSED_FORM_SETS)
+    t_v = median_time(lambda: tl.quintic_coefficients(start, end, T), args.repeats)
+    print(
+        f"closed-form quintic coefficients: {CLOSED_FORM_SETS / t_v:.3g} sets/s ({CLOSED_FORM_SETS:g} per call)"
+    )
+    print(
+        "* the attitude-augmented problem runs on solve_bvp under either method (see docs/solver.md)"
+    )
+
+
+if __name__ == "__main__":
+    main()
