@@ -97,7 +97,7 @@ def _progress(total: int, initial: int, enabled: bool):
 
 def _up_to_date(out: Path, spec: GridSpec) -> bool:
     try:
-        lib = read_library(out, verify=False)
+        lib = read_library(out, verify=True)
     except (LibraryError, OSError):
         return False
     return spec_digest(lib.grid_spec) == spec.sha256

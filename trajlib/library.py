@@ -463,6 +463,33 @@ def _digest(arr: np.ndarray) -> str:
     return h.hexdigest()
 
 
+ATTRS_KEY = "@attributes"  # manifest entry: SHA-256 of every attribute but these two
+_UNHASHED_ROOT_ATTRS = ("manifest", "complete")
+
+
+def _attrs_digest(f: h5py.File) -> str:
+    """SHA-256 of all attributes in the file (strings live in the unchecksummed global heap)."""
+    h = hashlib.sha256()
+    paths = ["/"]
+    f.visit(lambda name: paths.append("/" + name))
+    for path in sorted(paths):
+        attrs = f[path].attrs
+        for name in sorted(attrs):
+            if path == "/" and name in _UNHASHED_ROOT_ATTRS:
+                continue
+            v = attrs[name]
+            if isinstance(v, bytes | str):
+                enc = b"s:" + (v if isinstance(v, bytes) else v.encode())
+            else:
+                a = np.asarray(v)
+                if a.dtype.kind in "fiub":
+                    a = a.astype(a.dtype.newbyteorder("<"), copy=False)
+                enc = a.dtype.str.encode() + a.tobytes()
+            h.update(f"{path}\0{name}\0{len(enc)}\0".encode())
+            h.update(enc)
+    return h.hexdigest()
+
+
 def _datasets(lib: StanceLibrary) -> dict[str, np.ndarray]:
     """HDF5 path (without leading /) → array, in writing order."""
     out: dict[str, np.ndarray] = {f"axes/{a.name}": a.values for a in lib.axes}
@@ -617,7 +644,7 @@ def write_library(path: str | os.PathLike, lib: StanceLibrary) -> Path:
                 )
                 g.attrs["safety_factor"] = float(lib.heldout.safety_factor)
                 g.attrs["seed"] = np.int64(lib.heldout.seed)
-            f.attrs["manifest"] = _json(manifest)
+            f.attrs["manifest"] = _json({**manifest, ATTRS_KEY: _attrs_digest(f)})
             f.attrs["complete"] = np.int8(1)
             f.flush()
         with open(tmp, "rb+") as fh:
@@ -723,7 +750,17 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
         raise IncompleteLibraryError(
             "root attribute `complete` is not set: the writer did not finish."
         )
-    manifest = json.loads(_attr(f, "manifest"))
+    try:
+        manifest = json.loads(_attr(f, "manifest"))
+    except ValueError as exc:
+        raise LibraryCorruptError(
+            f"root attribute `manifest` is not valid JSON ({exc}); the file is damaged."
+        ) from None
+    if verify and manifest.pop(ATTRS_KEY, None) != _attrs_digest(f):
+        raise LibraryCorruptError(
+            "SHA-256 of the attributes does not match the manifest; the file is damaged."
+        )
+    manifest.pop(ATTRS_KEY, None)
     names = json.loads(_attr(f, "axis_names"))
     axes = []
     for name in names:

@@ -1,0 +1,231 @@
+"""The stance-library file format: committed schema-1.0.0 file, round trip, corruption, lookup."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from trajlib.library import (
+    ERROR_CHANNELS,
+    SCHEMA_NAME,
+    IncompleteLibraryError,
+    LibraryCorruptError,
+    LibraryFormatError,
+    SchemaVersionError,
+    data_digests,
+    read_library,
+    validate_library,
+    write_library,
+)
+from trajlib.lookup import OutsideGridError, StanceLookup, UnconvergedCellError
+
+DATA = Path(__file__).parent / "data"
+COMMITTED = DATA / "stance-library-1.0.0.h5"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def lib():
+    return read_library(COMMITTED)
+
+
+def _validate_cli(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "jobs.build_library", "validate", str(path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+# --- the committed library (backward compatibility) -------------------------------------
+
+
+def test_committed_library_reads_and_validates(lib):
+    assert lib.attrs["schema"] == SCHEMA_NAME
+    assert lib.attrs["schema_version"].split(".")[0] == "1"
+    assert lib.shape == (3, 2, 2)
+    assert lib.axis_names == ("gamma", "dx", "dl")
+    assert [a.units for a in lib.axes] == ["rad", "m/s", "m/s"]
+    assert lib.flat.shape == (3, 2, 2, 2, 4, 33) and lib.psi.shape == (3, 2, 2, 3, 33)
+    assert lib.converged.all()
+    # Nonlinear free-time stance near the nominal hop lasts about the passive 0.26 s.
+    assert np.all((lib.duration > 0.2) & (lib.duration < 0.32))
+    assert lib.cost["rho_u"] > 0 and lib.cost["free_time"] is True
+    # Every entry starts at the rest leg length with its axis' touchdown angle.
+    np.testing.assert_allclose(lib.flat[..., 0, 0, 0], lib.params.l0, rtol=0, atol=1e-9)
+    gamma = lib.axes[0].values[:, None, None]
+    np.testing.assert_allclose(lib.flat[..., 1, 0, 0], np.broadcast_to(gamma, lib.shape), atol=1e-9)
+    # ψ relative to touchdown starts at 0.
+    np.testing.assert_allclose(lib.psi[..., 0, 0], 0.0, atol=1e-12)
+    rep = validate_library(COMMITTED)
+    assert rep.ok, rep.problems
+    assert _validate_cli(COMMITTED).returncode == 0
+
+
+def test_lookup_reproduces_grid_nodes_exactly(lib):
+    look = StanceLookup(lib)
+    idx = (1, 0, 1)
+    point = [a.values[i] for a, i in zip(lib.axes, idx, strict=True)]
+    smp = look.interpolate(point)
+    assert smp.duration[0] == lib.duration[idx]
+    np.testing.assert_array_equal(smp.flat[0], lib.flat[idx])
+    traj = look.query(dict(zip(lib.axis_names, point, strict=True))).trajectory
+    T = lib.duration[idx]
+    t = lib.s * T
+    ch = traj.evaluate(t, ("l", "dl", "ddl"))
+    np.testing.assert_allclose(ch["l"], lib.flat[idx][0, 0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ch["dl"], lib.flat[idx][0, 1] / T, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(ch["ddl"], lib.flat[idx][0, 2] / T**2, rtol=1e-12, atol=1e-7)
+
+
+def test_lookup_is_exact_for_multilinear_data(lib):
+    """Data that are multilinear in the axes are reproduced exactly anywhere in the grid."""
+    rng = np.random.default_rng(0)
+    X = np.meshgrid(*(a.values for a in lib.axes), indexing="ij")
+    c = rng.normal(size=(4,))
+    T = 0.25 + 0.1 * X[0] - 0.05 * X[1] + 0.02 * X[2] + 0.3 * X[0] * X[1]
+    flat = c[0] + c[1] * X[0] + c[2] * X[1] * X[2] + c[3] * X[0] * X[1] * X[2]
+    syn = replace(
+        lib,
+        duration=T,
+        flat=np.broadcast_to(flat[..., None, None, None], lib.flat.shape).copy(),
+        psi=np.broadcast_to(flat[..., None, None], lib.psi.shape).copy(),
+    )
+    look = StanceLookup(syn)
+    lo = np.array([a.values[0] for a in lib.axes])
+    hi = np.array([a.values[-1] for a in lib.axes])
+    x = lo + (hi - lo) * rng.random((50, 3))
+    smp = look.interpolate(x)
+    g, dx, dl = x.T
+    np.testing.assert_allclose(
+        smp.duration, 0.25 + 0.1 * g - 0.05 * dx + 0.02 * dl + 0.3 * g * dx, rtol=1e-13
+    )
+    exact = c[0] + c[1] * g + c[2] * dx * dl + c[3] * g * dx * dl
+    np.testing.assert_allclose(smp.flat[:, 0, 0, 0], exact, rtol=1e-12, atol=1e-12)
+
+
+def test_lookup_refuses_outside_grid_and_unconverged_cells(lib):
+    look = StanceLookup(lib)
+    inside = {a.name: float(a.values.mean()) for a in lib.axes}
+    assert look.query(inside).trajectory.duration > 0
+    with pytest.raises(OutsideGridError, match="gamma"):
+        look.query({**inside, "gamma": lib.axes[0].values[-1] + 0.01})
+    status = lib.records["status"].copy()
+    status[0, 0, 0] = 10  # a timeout at one corner of cell (0, 0, 0)
+    flat, psi, T = lib.flat.copy(), lib.psi.copy(), lib.duration.copy()
+    flat[0, 0, 0], psi[0, 0, 0], T[0, 0, 0] = np.nan, np.nan, np.nan
+    broken = replace(lib, records={**lib.records, "status": status}, flat=flat, psi=psi, duration=T)
+    look = StanceLookup(broken)
+    assert not look.cell_ok[0, 0, 0] and look.cell_ok[1, 0, 0]
+    with pytest.raises(UnconvergedCellError, match="did not converge"):
+        look.query({"gamma": 0.08, "dx": 0.4, "dl": -2.45})
+    assert look.query({"gamma": 0.10, "dx": 0.4, "dl": -2.45}).trajectory.duration > 0
+
+
+def test_error_estimate_per_cell(lib):
+    look = StanceLookup(lib)
+    est = look.query({"gamma": 0.08, "dx": 0.4, "dl": -2.45}).error_estimate
+    assert set(est) == set(ERROR_CHANNELS)
+    assert all(v is not None and v > 0 for v in est.values())
+    assert est["T"] < 1e-3  # s
+
+
+# --- writer -------------------------------------------------------------------------------
+
+
+def test_round_trip_is_bit_identical(lib, tmp_path):
+    out = write_library(tmp_path / "copy.h5", lib)
+    again = read_library(out)
+    assert data_digests(again, reproducible_only=False) == data_digests(
+        lib, reproducible_only=False
+    )
+    assert again.grid_spec == lib.grid_spec and again.params == lib.params
+    assert [p.name for p in tmp_path.iterdir()] == ["copy.h5"]  # no temp file left
+
+
+def test_writer_refuses_data_at_failed_entries(lib, tmp_path):
+    status = lib.records["status"].copy()
+    status[0, 0, 0] = 1
+    bad = replace(lib, records={**lib.records, "status": status})
+    with pytest.raises(LibraryFormatError, match="failures must be NaN"):
+        write_library(tmp_path / "bad.h5", bad)
+    assert not (tmp_path / "bad.h5").exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- damaged files ---------------------------------------------------------------------------
+
+
+def _expect_rejected(path: Path, exc_type, match: str):
+    with pytest.raises(exc_type, match=match):
+        read_library(path)
+    proc = _validate_cli(path)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert exc_type.__name__ in proc.stderr
+
+
+def test_truncated_file_is_rejected(tmp_path):
+    path = tmp_path / "truncated.h5"
+    data = COMMITTED.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3])
+    _expect_rejected(path, LibraryCorruptError, "truncated|damaged|readable")
+
+
+def test_flipped_byte_in_data_is_rejected(tmp_path):
+    path = tmp_path / "flipped.h5"
+    shutil.copy(COMMITTED, path)
+    with h5py.File(path, "r") as f:
+        info = f["entries/flat"].id.get_chunk_info(0)
+    raw = bytearray(path.read_bytes())
+    raw[info.byte_offset + info.size // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+    _expect_rejected(path, LibraryCorruptError, "entries/flat")
+
+
+def test_flipped_byte_in_metadata_is_rejected(tmp_path):
+    path = tmp_path / "meta.h5"
+    shutil.copy(COMMITTED, path)
+    raw = bytearray(path.read_bytes())
+    pos = raw.find(b"consistent")  # the `convention` attribute's value
+    assert pos > 0
+    raw[pos] ^= 0x20
+    path.write_bytes(bytes(raw))
+    _expect_rejected(path, LibraryCorruptError, "damaged|readable")
+
+
+@pytest.mark.parametrize(
+    ("attr", "value", "match"),
+    [("schema_version", "2.0.0", "not supported"), ("schema", "someone-else/library", "schema")],
+)
+def test_wrong_schema_is_rejected(tmp_path, attr, value, match):
+    path = tmp_path / "other.h5"
+    shutil.copy(COMMITTED, path)
+    with h5py.File(path, "a") as f:
+        f.attrs[attr] = value
+    _expect_rejected(path, SchemaVersionError, match)
+
+
+def test_incomplete_file_is_rejected(tmp_path):
+    path = tmp_path / "incomplete.h5"
+    shutil.copy(COMMITTED, path)
+    with h5py.File(path, "a") as f:
+        f.attrs["complete"] = np.int8(0)
+    _expect_rejected(path, IncompleteLibraryError, "complete")
+
+
+def test_checksum_manifest_catches_rewritten_data(tmp_path):
+    """A valid HDF5 write that changes data (Fletcher32 recomputed) fails the SHA-256 manifest."""
+    path = tmp_path / "edited.h5"
+    shutil.copy(COMMITTED, path)
+    with h5py.File(path, "a") as f:
+        f["entries/duration"][0, 0, 0] += 1e-9
+    _expect_rejected(path, LibraryCorruptError, "SHA-256 of `/entries/duration`")
