@@ -1,0 +1,388 @@
+"""Online minimum-jerk controller (paper Sec. III): re-plan at every contact change.
+
+At touchdown it solves the stance BVP (:func:`trajlib.solve_stance`) from the *measured*
+touchdown state; at liftoff (and at a start in flight) it plans the flight leg swing in
+closed form from the measured state. In between it applies the plan:
+
+    F_act = F_act,plan(t) − m (k_p,l ẽ_l + k_d,l ẽ_l̇)                 (stance only)
+    τ     = τ_plan(t) − I_γ (k_p,γ ẽ_γ + k_d,γ ẽ_γ̇) + k_p,ψ ẽ_ψ + k_d,ψ ẽ_ψ̇
+
+where the plan is sampled once per phase on :data:`PLAN_SAMPLES` points and interpolated
+linearly in time, e = measured − planned, ẽ is e passed through a first-order low-pass
+filter with time constant ``filter_time`` (the feedforward does the fast part, so the
+feedback only needs a low bandwidth, and noise is kept out of the torque rate), and
+I_γ = m l_plan² in stance, J_leg in flight. ``feedback=False`` gives the paper's open loop.
+
+**Attitude.** The plain stance problem does not regulate ψ: the flight swing turns the
+body by −(J_leg/I_b)·Δγ every hop. The augmented core problem (``AttitudeTarget``) does
+not converge at the needed targets (see docs/simulator.md), so ψ is regulated through the
+liftoff angle: the stance plan ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations
+on the closed-form ρ_u = 0 plan, clipped to ±``max_liftoff_shift``) so that the predicted
+body angle at the next touchdown moves a fraction ``attitude_gain`` of the way to ψ_d.
+
+**Plan/plant mismatch.**
+- The stance plan runs out before the plant lifts off: the actuator goes passive
+  (F_act = τ = 0) and the spring finishes the extension; the overrun time is reported at
+  liftoff (``overrun``).
+- The plant lifts off before the stance plan ends: the rest of the plan is dropped and the
+  flight is planned from the measured liftoff state (``cut``: plan time left, s).
+- The flight plan ends with no touchdown: the reference is frozen at (γ_d, 0) and held by
+  the hold gains (always on, even with ``feedback=False``); the late time is reported at
+  touchdown (``late``).
+- A failed stance solve falls back to the closed-form stance at the free-time optimum
+  (``fallback`` = 1).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..boundary import StanceBoundary, TouchdownState, flat_state_at_contact, stance_boundary
+from ..bvp import (
+    SolverOptions,
+    StanceProblem,
+    StanceSolution,
+    closed_form_stance,
+    optimal_free_time,
+    solve_stance,
+)
+from ..errors import ParameterError
+from ..flight import flight_quintic
+from ..params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
+from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time, foot_placement
+from ..quintic import quintic_eval
+from .base import Controller, Observation
+from .pd import MAX_PLACEMENT_FRACTION
+
+__all__ = ["FeedbackGains", "BVPControllerConfig", "BVPController", "PLAN_SAMPLES"]
+
+PLAN_SAMPLES = 2001  # samples of each plan for the linear interpolation of the feedforward
+_SECANT_ITERATIONS = 4  # of the liftoff-angle search
+_SECANT_STEP = 0.01  # rad, first trial shift of the liftoff angle
+_PLAN_CHANNELS = ("F_act", "tau", "l", "dl", "gamma", "dgamma", "psi", "dpsi")
+
+
+@dataclass(frozen=True)
+class FeedbackGains:
+    """Tracking-feedback gains of the BVP controller.
+
+    Attributes
+    ----------
+    kp_l, kd_l : float
+        Leg length, 1/s² and 1/s (times m gives N/m and N·s/m).
+    kp_gamma, kd_gamma : float
+        Leg angle, 1/s² and 1/s (times the leg's inertia about the hip).
+    kp_psi, kd_psi : float
+        Body angle in stance, N·m/rad and N·m·s/rad (0: ψ is left to the plan).
+    filter_time : float
+        Time constant of the low-pass filter on the errors, s.
+    kp_hold, kd_hold : float
+        Leg-angle hold after the flight plan ends, 1/s² and 1/s.
+    """
+
+    kp_l: float = 100.0  # 1/s²
+    kd_l: float = 20.0  # 1/s
+    kp_gamma: float = 100.0  # 1/s²
+    kd_gamma: float = 20.0  # 1/s
+    kp_psi: float = 0.0  # N·m/rad
+    kd_psi: float = 0.0  # N·m·s/rad
+    filter_time: float = 0.01  # s
+    kp_hold: float = 400.0  # 1/s²
+    kd_hold: float = 40.0  # 1/s
+
+    def __post_init__(self) -> None:
+        for name in ("kp_l", "kd_l", "kp_gamma", "kd_gamma", "kp_psi", "kd_psi", "kp_hold",
+                     "kd_hold"):
+            object.__setattr__(self, name, check_positive(f"gains.{name}", getattr(self, name),
+                                                          allow_zero=True))
+        object.__setattr__(self, "filter_time",
+                           check_positive("gains.filter_time", self.filter_time, allow_zero=True))
+
+
+@dataclass(frozen=True)
+class BVPControllerConfig:
+    """Options of the online BVP controller.
+
+    Attributes
+    ----------
+    convention : {"consistent", "paper"}
+        Stance boundary conditions (:func:`trajlib.stance_boundary`).
+    cost : StanceCost
+    solver : SolverOptions
+    free_time : bool
+        Free stance time (with the cost's time weight) or a fixed one.
+    stance_time : float or None
+        Fixed stance time, s, when ``free_time`` is False (default T_nom).
+    feedback : bool
+        Tracking feedback on (default) or the paper's open loop.
+    gains : FeedbackGains
+    attitude : {"liftoff-angle", "none"}
+        Body-angle regulation (see the module docstring).
+    attitude_gain : float
+        Fraction of the predicted ψ error removed per hop, 1.
+    max_liftoff_shift : float
+        Bound on the liftoff-angle shift δ, rad.
+    psi_d : float
+        Desired body angle at touchdown, rad.
+    k_dx : float
+        Foot-placement speed gain, s.
+    T_s : float or None
+        Stance time in the foot placement, s (default π√(m/k), as the PD).
+    """
+
+    convention: str = "consistent"
+    cost: StanceCost = field(default_factory=StanceCost)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    free_time: bool = True
+    stance_time: float | None = None
+    feedback: bool = True
+    gains: FeedbackGains = field(default_factory=FeedbackGains)
+    attitude: str = "liftoff-angle"
+    attitude_gain: float = 0.5
+    max_liftoff_shift: float = 0.1  # rad
+    psi_d: float = 0.0  # rad
+    k_dx: float = FOOT_PLACEMENT_GAIN  # s
+    T_s: float | None = None  # s
+
+    def __post_init__(self) -> None:
+        if self.attitude not in ("liftoff-angle", "none"):
+            raise ParameterError("attitude", self.attitude, "must be 'liftoff-angle' or 'none'")
+        if not 0 <= self.attitude_gain <= 1:
+            raise ParameterError("attitude_gain", self.attitude_gain, "must lie in [0, 1]")
+        check_positive("max_liftoff_shift", self.max_liftoff_shift, allow_zero=True)
+        check_finite("psi_d", self.psi_d)
+        if self.stance_time is not None:
+            check_positive("stance_time", self.stance_time)
+
+
+class _Plan:
+    """A phase plan sampled on a uniform grid, interpolated linearly in time."""
+
+    def __init__(self, t0: float, duration: float, values: dict[str, np.ndarray]):
+        self.t0, self.T = t0, duration
+        self.n = next(iter(values.values())).size
+        self.h = duration / (self.n - 1)
+        self.cols = {k: v.tolist() for k, v in values.items()}
+
+    def at(self, t: float, names) -> list[float]:
+        r = (t - self.t0) / self.h
+        i = min(max(int(r), 0), self.n - 2)
+        w = min(max(r - i, 0.0), 1.0)
+        return [(1.0 - w) * self.cols[k][i] + w * self.cols[k][i + 1] for k in names]
+
+
+class BVPController(Controller):
+    """Online minimum-jerk controller.
+
+    Parameters
+    ----------
+    params : HopperParams
+        The controller's model (may differ from the plant's, to study mismatch).
+    gait : GaitTarget
+    config : BVPControllerConfig
+    """
+
+    name = "bvp"
+
+    def __init__(self, params: HopperParams | None = None, gait: GaitTarget | None = None,
+                 config: BVPControllerConfig | None = None):
+        self.p = params or HopperParams()
+        self.gait = gait or GaitTarget()
+        self.cfg = config or BVPControllerConfig()
+        self.T_s = self.cfg.T_s or self.p.stance_half_period
+        self.plan: _Plan | None = None
+        self.stance = False
+        self.gamma_d = 0.0
+        self.dgamma_td = 0.0
+        self.solves: list[dict] = []
+        self._warm: StanceSolution | None = None
+        self._ef = [0.0] * 6
+        self.dt = 1e-4
+
+    # --- planning ---------------------------------------------------------------------
+
+    def target_angle(self, dx: float) -> float:
+        """Touchdown angle γ_d from the forward speed, rad (as the PD controller)."""
+        x_f = float(foot_placement(dx, self.gait.dx, self.T_s, self.cfg.k_dx))
+        lim = MAX_PLACEMENT_FRACTION * self.p.l0
+        return math.asin(min(max(x_f, -lim), lim) / self.p.l0)
+
+    def _boundary(self, td: TouchdownState, shift: float) -> StanceBoundary:
+        b = stance_boundary(td, self.p, self.gait, self.cfg.convention)
+        if shift == 0.0:
+            return b
+        g_lo = -td.gamma + shift
+        dy_lo = float(apex_vertical_speed(self.gait.apex, self.p.l0 * math.cos(g_lo), self.p))
+        end = flat_state_at_contact(g_lo, self.gait.dx, dy_lo, self.p)
+        return StanceBoundary(b.start, end, b.convention)
+
+    def _predicted_psi(self, td: TouchdownState, obs: Observation, shift: float) -> float:
+        """Body angle at the next touchdown if the stance ends at −γ_td + shift, rad."""
+        p = self.p
+        b = self._boundary(td, shift)
+        T = self._closed_form_time(b)
+        ch = closed_form_stance(b, T, p, obs.dpsi).evaluate([T], ("psi", "dpsi"))
+        g_lo, dg_lo = b.end[1], b.end[3]
+        dy_lo = b.end[2] * math.cos(g_lo) - p.l0 * dg_lo * math.sin(g_lo)
+        g_next = self.target_angle(self.gait.dx)
+        T_f = float(flight_time(p.l0 * math.cos(g_lo), dy_lo, p.l0 * math.cos(g_next), p))
+        dpsi_lo = float(ch["dpsi"][0])
+        swing = -(p.J_leg / p.I_b) * (g_next - g_lo - dg_lo * T_f)
+        return obs.psi + float(ch["psi"][0]) + dpsi_lo * T_f + swing
+
+    def _closed_form_time(self, b: StanceBoundary) -> float:
+        if not self.cfg.free_time:
+            return self._fixed_time()
+        problem = StanceProblem(b, self.p, self.cfg.cost)
+        return optimal_free_time(b, problem.rho_t, problem.weights)
+
+    def _fixed_time(self) -> float:
+        from ..bvp import nominal_stance_time
+
+        return self.cfg.stance_time or nominal_stance_time(self.p, self.gait)
+
+    def _liftoff_shift(self, td: TouchdownState, obs: Observation) -> float:
+        cfg = self.cfg
+        if cfg.attitude == "none" or cfg.convention != "consistent":
+            return 0.0
+        psi_now = obs.psi
+        goal = psi_now + cfg.attitude_gain * (cfg.psi_d - psi_now)
+        lim = cfg.max_liftoff_shift
+        a, fa = 0.0, self._predicted_psi(td, obs, 0.0) - goal
+        b = _SECANT_STEP
+        for _ in range(_SECANT_ITERATIONS):
+            fb = self._predicted_psi(td, obs, b) - goal
+            if fb == fa:
+                break
+            a, fa, b = b, fb, b - fb * (b - a) / (fb - fa)
+            b = min(max(b, -lim), lim)
+            if abs(fa) < 1e-9:
+                break
+        return float(b)
+
+    def _sample(self, traj, t0: float) -> _Plan:
+        ts = np.linspace(0.0, traj.duration, PLAN_SAMPLES)
+        return _Plan(t0, traj.duration, traj.evaluate(ts, _PLAN_CHANNELS))
+
+    def on_touchdown(self, obs: Observation) -> dict:
+        info = {}
+        if self.plan is not None and not self.stance and obs.t > self.plan.t0 + self.plan.T:
+            info["late"] = obs.t - (self.plan.t0 + self.plan.T)
+        self.stance = True
+        self._ef = [0.0] * 6
+        t0 = time.perf_counter()
+        td = TouchdownState(obs.gamma, obs.dx, min(obs.dy, -1e-6))
+        shift = self._liftoff_shift(td, obs)
+        b = self._boundary(td, shift)
+        T = None if self.cfg.free_time else self._fixed_time()
+        problem = StanceProblem(b, self.p, self.cfg.cost, T=T, dpsi0=obs.dpsi)
+        sol = solve_stance(problem, self.cfg.solver, warm_start=self._warm)
+        if not sol.success and self._warm is not None:
+            sol = solve_stance(problem, self.cfg.solver)
+        if sol.success:
+            traj, fallback = sol.trajectory, 0
+            self._warm = sol
+        else:
+            traj = closed_form_stance(b, self._closed_form_time(b), self.p, obs.dpsi)
+            fallback = 1
+        self.plan = self._sample(traj, obs.t)
+        self.plan_psi0 = obs.psi
+        elapsed = time.perf_counter() - t0
+        self.solves.append({"kind": "stance", "t": obs.t, "success": bool(sol.success),
+                            "status": int(sol.status), "time": elapsed,
+                            "solver_time": sol.solve_time, "duration": traj.duration})
+        info.update(solve_time=elapsed, solve_ok=float(sol.success), fallback=fallback,
+                    plan_duration=traj.duration, liftoff_shift=shift)
+        return info
+
+    def on_liftoff(self, obs: Observation) -> dict:
+        info = {}
+        if self.plan is not None and self.stance:
+            left = self.plan.t0 + self.plan.T - obs.t
+            info["cut" if left > 0 else "overrun"] = abs(left)
+        self.stance = False
+        self._ef = [0.0] * 6
+        t0 = time.perf_counter()
+        p = self.p
+        self.gamma_d = self.target_angle(obs.dx)
+        y_td = p.l0 * math.cos(self.gamma_d)
+        try:
+            T = float(flight_time(obs.y, obs.dy, y_td, p))
+        except ParameterError:
+            T = 0.0
+        if T <= self.dt:  # apex below the touchdown height: hold the angle at once
+            self.plan = None
+            info.update(gamma_d=self.gamma_d, flight_plan_ok=0.0)
+            return info
+        dy_td = obs.dy - p.g * T
+        self.dgamma_td = float(flat_state_at_contact(self.gamma_d, obs.dx, dy_td, p)[3])
+        coef = flight_quintic(obs.gamma, obs.dgamma, 0.0, self.gamma_d, self.dgamma_td, 0.0, T)
+        s = np.linspace(0.0, 1.0, PLAN_SAMPLES)
+        d = quintic_eval(np.asarray(coef)[:, None], s, order=2)
+        gam, dgam, ddgam = d[0], d[1] / T, d[2] / T**2
+        values = {"gamma": gam, "dgamma": dgam, "tau": p.J_leg * ddgam}
+        self.plan = _Plan(obs.t, T, values)
+        elapsed = time.perf_counter() - t0
+        self.solves.append({"kind": "flight", "t": obs.t, "success": True, "status": 0,
+                            "time": elapsed, "solver_time": elapsed, "duration": T})
+        info.update(gamma_d=self.gamma_d, flight_plan_ok=1.0, solve_time=elapsed,
+                    plan_duration=T)
+        return info
+
+    # --- the command --------------------------------------------------------------------
+
+    def _filter(self, errors: list[float]) -> list[float]:
+        tf = self.cfg.gains.filter_time
+        if tf == 0.0:
+            return errors
+        a = self.dt / (tf + self.dt)
+        self._ef = [f + a * (e - f) for f, e in zip(self._ef, errors)]
+        return self._ef
+
+    def command(self, obs: Observation) -> tuple[float, float]:
+        g, p, fb = self.cfg.gains, self.p, self.cfg.feedback
+        plan = self.plan
+        if obs.stance:
+            if plan is None or obs.t > plan.t0 + plan.T:
+                return 0.0, 0.0  # the plan has run out: passive leg until liftoff
+            F, tau, l, dl, gam, dgam, psi, dpsi = plan.at(obs.t, _PLAN_CHANNELS)
+            if not fb:
+                return F, tau
+            e = self._filter([obs.l - l, obs.dl - dl, obs.gamma - gam, obs.dgamma - dgam,
+                              obs.psi - (self.plan_psi0 + psi), obs.dpsi - dpsi])
+            F -= p.m * (g.kp_l * e[0] + g.kd_l * e[1])
+            tau -= p.m * l * l * (g.kp_gamma * e[2] + g.kd_gamma * e[3])
+            tau += g.kp_psi * e[4] + g.kd_psi * e[5]
+            return F, tau
+        if plan is None or obs.t > plan.t0 + plan.T:  # flight plan over, no touchdown yet
+            return 0.0, -p.J_leg * (g.kp_hold * (obs.gamma - self.gamma_d)
+                                    + g.kd_hold * obs.dgamma)
+        gam, dgam, tau = plan.at(obs.t, ("gamma", "dgamma", "tau"))
+        if not fb:
+            return 0.0, tau
+        e = self._filter([0.0, 0.0, obs.gamma - gam, obs.dgamma - dgam, 0.0, 0.0])
+        return 0.0, tau - p.J_leg * (g.kp_gamma * e[2] + g.kd_gamma * e[3])
+
+    def summary(self) -> dict:
+        st = [s["time"] for s in self.solves if s["kind"] == "stance"]
+        fl = [s["time"] for s in self.solves if s["kind"] == "flight"]
+
+        def stats(v):
+            if not v:
+                return {"count": 0}
+            a = np.asarray(v)
+            return {"count": int(a.size), "median_s": float(np.median(a)),
+                    "max_s": float(a.max()), "total_s": float(a.sum())}
+
+        return {"stance_solves": stats(st), "flight_plans": stats(fl),
+                "stance_failures": sum(1 for s in self.solves
+                                       if s["kind"] == "stance" and not s["success"])}
+
+
+def default_bvp_config(**changes) -> BVPControllerConfig:
+    """``BVPControllerConfig()`` with ``changes`` applied (``dataclasses.replace``)."""
+    return replace(BVPControllerConfig(), **changes)

@@ -1,0 +1,335 @@
+"""The hybrid model of the simulator as data: phases, their dynamics, guards and resets.
+
+Continuous states (tuples, or arrays with time on the trailing axis)::
+
+    flight  x = [x_cm, y_cm, ẋ, ẏ, γ, γ̇, ψ, ψ̇]        (m, m, m/s, m/s, rad, rad/s, rad, rad/s)
+    stance  x = [l, γ, l̇, γ̇, ψ, ψ̇, x_foot]            (m, rad, m/s, rad/s, rad, rad/s, m)
+
+Inputs u = [F_act, τ]: actuator leg force beyond spring and damper (N) and hip torque (N·m).
+
+Flight: ballistic CoM, leg held at l0, J_leg γ̈ = τ, I_b ψ̈ = −τ (as
+:func:`trajlib.dynamics.flight_rhs`). Stance: foot pinned at ``x_foot``, massless leg, leg force
+k(l0 − l) − c l̇ + F_act (as :func:`trajlib.dynamics.stance_rhs`), and the body again
+I_b ψ̈ = −τ.
+
+Four phases, two per contact state, so that every guard is a stateless function of (x, u):
+
+============  =======  ===========================================================
+phase         contact  guards (→ next phase)
+============  =======  ===========================================================
+``ascent``    flight   apex ẏ ↓ 0 (→ descent, marker); touchdown (→ loading)
+``descent``   flight   touchdown: foot height y − l0 cos γ ↓ 0 (→ loading)
+``loading``   stance   normal force ↑ N_on (→ loaded, marker); leg ↑ l0 (→ ascent)
+``loaded``    stance   normal force ↓ N_off while l̇ > 0 (→ ascent); leg ↑ l0 (→ ascent)
+============  =======  ===========================================================
+
+A *marker* guard changes only the phase label: the dynamics on both sides are the same, so
+the step is not split. The normal force is about 0 at the instant of touchdown, so the
+liftoff test on it is armed only after it has exceeded N_on ("loading" → "loaded").
+
+Resets: at touchdown l = l0, (l̇, γ̇) follow from the CoM velocity (the leg's own angular
+momentum J_leg γ̇ is absorbed by the ground), ψ and ψ̇ are kept and the foot is fixed at
+x_cm + l0 sin γ. At liftoff the CoM position and velocity follow from the leg state and the
+leg snaps to l0 (it is massless); γ, γ̇, ψ and ψ̇ are kept.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .coords import cartesian_to_polar, polar_to_cartesian
+from .dynamics import passive_leg_force
+from .flatness import stance_accelerations
+from .params import HopperParams, check_positive
+
+__all__ = [
+    "FLIGHT_DIM",
+    "STANCE_DIM",
+    "ContactModel",
+    "Guard",
+    "Phase",
+    "phase_table",
+    "flight_derivative",
+    "stance_derivative",
+    "stance_forces",
+    "foot_height",
+    "touchdown_reset",
+    "liftoff_reset",
+    "mechanical_energy",
+    "measure_flight",
+    "measure_stance",
+    "PHASE_CODES",
+]
+
+FLIGHT_DIM = 8
+STANCE_DIM = 7
+PHASE_CODES = {"ascent": 0, "descent": 1, "loading": 2, "loaded": 3}
+
+NORMAL_ON_FRACTION = 0.1  # of m·g: the normal force must exceed this to arm liftoff
+NORMAL_OFF_FRACTION = 0.01  # of m·g: liftoff when the normal force falls below this
+
+
+@dataclass(frozen=True)
+class ContactModel:
+    """Thresholds of the liftoff test on the normal ground force.
+
+    Attributes
+    ----------
+    normal_on : float
+        Arming threshold as a fraction of m·g (dimensionless).
+    normal_off : float
+        Liftoff threshold as a fraction of m·g (dimensionless), below ``normal_on``.
+    """
+
+    normal_on: float = NORMAL_ON_FRACTION
+    normal_off: float = NORMAL_OFF_FRACTION
+
+    def __post_init__(self) -> None:
+        on = check_positive("contact.normal_on", self.normal_on)
+        off = check_positive("contact.normal_off", self.normal_off)
+        if not off < on:
+            from .errors import ParameterError
+
+            raise ParameterError("contact.normal_off", off, f"must be < normal_on = {on}")
+        object.__setattr__(self, "normal_on", on)
+        object.__setattr__(self, "normal_off", off)
+
+
+# --- dynamics ---------------------------------------------------------------------------
+
+
+def flight_derivative(x, u, params: HopperParams):
+    """Time derivative of the flight state.
+
+    Parameters
+    ----------
+    x : sequence, length 8
+        [x_cm, y_cm, ẋ, ẏ, γ, γ̇, ψ, ψ̇]; each entry a float or an array (trailing time axis).
+    u : sequence, length 2
+        [F_act, τ] in N and N·m (F_act has no effect in flight).
+    params : HopperParams
+
+    Returns
+    -------
+    tuple of 8
+        Derivatives, broadcast like the inputs.
+    """
+    tau = u[1]
+    return (x[2], x[3], 0.0 * x[2], -params.g + 0.0 * x[3], x[5], tau / params.J_leg, x[7],
+            -tau / params.I_b)
+
+
+def stance_derivative(x, u, params: HopperParams):
+    """Time derivative of the stance state.
+
+    Parameters
+    ----------
+    x : sequence, length 7
+        [l, γ, l̇, γ̇, ψ, ψ̇, x_foot] in m, rad, m/s, rad/s, rad, rad/s, m.
+    u : sequence, length 2
+        [F_act, τ] in N and N·m.
+    params : HopperParams
+
+    Returns
+    -------
+    tuple of 7
+    """
+    l, gam, dl, dgam = x[0], x[1], x[2], x[3]
+    u1 = (passive_leg_force(l, dl, params) + u[0]) / params.m
+    ddl, ddgam = stance_accelerations(l, gam, dl, dgam, u1, u[1] / params.m, params)
+    return (dl, dgam, ddl, ddgam, x[5], -u[1] / params.I_b + 0.0 * x[5], 0.0 * x[6])
+
+
+def stance_forces(x, u, params: HopperParams):
+    """Leg force and ground reaction in stance, N.
+
+    The massless leg passes F along the leg and τ/l across it (as
+    :func:`trajlib.flatness.ground_reaction`).
+
+    Returns
+    -------
+    F, normal, tangential
+        Total leg force (positive extends), vertical and horizontal ground force on the
+        foot; vectorised like ``x``.
+    """
+    l, gam = x[0], x[1]
+    F = passive_leg_force(l, x[2], params) + u[0]
+    ft = u[1] / l
+    s, c = np.sin(gam), np.cos(gam)
+    return F, F * c - ft * s, -F * s - ft * c
+
+
+# --- guards ---------------------------------------------------------------------------
+
+
+def foot_height(x, u, params: HopperParams):
+    """Height of the foot above the ground in flight, y − l0 cos γ, m."""
+    return x[1] - params.l0 * np.cos(x[4])
+
+
+def vertical_speed(x, u, params: HopperParams):
+    """ẏ in flight, m/s: its downward zero is the apex."""
+    return x[3]
+
+
+def leg_extension(x, u, params: HopperParams):
+    """l − l0 in stance, m: its upward zero ends stance."""
+    return x[0] - params.l0
+
+
+def _normal_force(x, u, params: HopperParams):
+    return stance_forces(x, u, params)[1]
+
+
+def _extending(x, u, params: HopperParams) -> bool:
+    return x[2] > 0.0
+
+
+@dataclass(frozen=True)
+class Guard:
+    """An event function with a direction, the phase it leads to and its reset.
+
+    Attributes
+    ----------
+    name : str
+        Event name, e.g. ``"touchdown"``.
+    fn : callable
+        ``fn(x, u, params) -> float``; the event is its zero crossing.
+    direction : int
+        −1 fires on a downward crossing, +1 on an upward one.
+    target : str
+        Next phase.
+    reset : callable or None
+        ``reset(x, params) -> x'``; ``None`` for a marker (same dynamics, no split step).
+    level : float
+        The crossing level in ``fn``'s unit (``fn − level`` is root-found).
+    enabled : callable or None
+        ``enabled(x, u, params) -> bool``, checked at the crossing (e.g. leg extending).
+    """
+
+    name: str
+    fn: Callable
+    direction: int
+    target: str
+    reset: Callable | None = None
+    level: float = 0.0
+    enabled: Callable | None = None
+
+    def value(self, x, u, params: HopperParams) -> float:
+        """Signed event value ``direction·(fn − level)``: the event is its rise through 0."""
+        return self.direction * (self.fn(x, u, params) - self.level)
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One phase of the hybrid model.
+
+    Attributes
+    ----------
+    name : str
+    contact : {"flight", "stance"}
+    derivative : callable
+        ``derivative(x, u, params) -> tuple``.
+    guards : tuple of Guard
+    measure : callable
+        ``measure(x, params) -> list`` of the true values of
+        :data:`trajlib.noise.MEASURED_SIGNALS` (x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇).
+    """
+
+    name: str
+    contact: str
+    derivative: Callable
+    guards: tuple
+    measure: Callable
+
+    @property
+    def code(self) -> int:
+        return PHASE_CODES[self.name]
+
+
+# --- what the sensors see ---------------------------------------------------------------
+
+
+def measure_flight(x, params: HopperParams) -> list:
+    """[x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇] from the flight state (l = l0, l̇ = 0)."""
+    return [x[0], x[1], x[2], x[3], params.l0, x[4], 0.0, x[5], x[6], x[7]]
+
+
+def measure_stance(x, params: HopperParams) -> list:
+    """[x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇] from the stance state (scalar floats)."""
+    l, gam, dl, dgam = x[0], x[1], x[2], x[3]
+    s, c = math.sin(gam), math.cos(gam)
+    return [x[6] - l * s, l * c, -dl * s - l * dgam * c, dl * c - l * dgam * s,
+            l, gam, dl, dgam, x[4], x[5]]
+
+
+# --- resets ---------------------------------------------------------------------------
+
+
+def touchdown_reset(x, params: HopperParams):
+    """Flight state at touchdown → stance state (see the module docstring)."""
+    gam = x[4]
+    rx, ry = -params.l0 * np.sin(gam), params.l0 * np.cos(gam)
+    _, _, dl, dgam = cartesian_to_polar(rx, ry, x[2], x[3])
+    return (params.l0, gam, float(dl), float(dgam), x[6], x[7], x[0] - rx)
+
+
+def liftoff_reset(x, params: HopperParams):
+    """Stance state at liftoff → flight state (see the module docstring)."""
+    rx, ry, dx, dy = polar_to_cartesian(x[0], x[1], x[2], x[3])
+    return (x[6] + float(rx), float(ry), float(dx), float(dy), x[1], x[3], x[4], x[5])
+
+
+def phase_table(params: HopperParams, contact: ContactModel | None = None) -> dict[str, Phase]:
+    """The four phases with their dynamics, guards and resets.
+
+    Parameters
+    ----------
+    params : HopperParams
+        Sets the normal-force levels N_on, N_off (fractions of m·g).
+    contact : ContactModel, optional
+    """
+    contact = contact or ContactModel()
+    mg = params.m * params.g
+    touchdown = Guard("touchdown", foot_height, -1, "loading", touchdown_reset)
+    full_leg = Guard("liftoff", leg_extension, +1, "ascent", liftoff_reset)
+    return {
+        "ascent": Phase(
+            "ascent", "flight", flight_derivative,
+            (Guard("apex", vertical_speed, -1, "descent"), touchdown), measure_flight,
+        ),
+        "descent": Phase("descent", "flight", flight_derivative, (touchdown,), measure_flight),
+        "loading": Phase(
+            "loading", "stance", stance_derivative,
+            (Guard("loaded", _normal_force, +1, "loaded", level=contact.normal_on * mg), full_leg),
+            measure_stance,
+        ),
+        "loaded": Phase(
+            "loaded", "stance", stance_derivative,
+            (
+                Guard("liftoff", _normal_force, -1, "ascent", liftoff_reset,
+                      level=contact.normal_off * mg, enabled=_extending),
+                full_leg,
+            ),
+            measure_stance,
+        ),
+    }
+
+
+def mechanical_energy(contact: str, x, params: HopperParams, include_leg: bool = True):
+    """Total mechanical energy, J (vectorised).
+
+    Flight: ½m(ẋ² + ẏ²) + m g y + ½ J_leg γ̇² (if ``include_leg``) + ½ I_b ψ̇².
+    Stance: ½m(l̇² + l² γ̇²) + m g l cos γ + ½ k (l0 − l)² + ½ I_b ψ̇².
+    """
+    p = params
+    if contact == "flight":
+        e = 0.5 * p.m * (x[2] ** 2 + x[3] ** 2) + p.m * p.g * x[1] + 0.5 * p.I_b * x[7] ** 2
+        return e + (0.5 * p.J_leg * x[5] ** 2 if include_leg else 0.0)
+    l, gam, dl, dgam = x[0], x[1], x[2], x[3]
+    return (0.5 * p.m * (dl**2 + l**2 * dgam**2) + p.m * p.g * l * np.cos(gam)
+            + 0.5 * p.k * (p.l0 - l) ** 2 + 0.5 * p.I_b * x[5] ** 2)

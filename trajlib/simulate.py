@@ -1,0 +1,498 @@
+"""Hybrid simulation of the hopper: a thin orchestrator over the phase table.
+
+Each control step: observe (with noise) → controller command (held over the step, with
+actuator noise) → one fixed-step RK4 step of the phase's dynamics → failure checks →
+guards. A guard whose signed value rises through 0 inside the step is located by Brent's
+method on the event function along the RK4 step of partial length; a contact change then
+ends the step at the event, applies the reset and restarts the grid from the event time.
+Marker guards (apex, normal force armed) only relabel the phase.
+
+The model, guards and resets are in :mod:`trajlib.phases`; the noise in
+:mod:`trajlib.noise`; the controllers in :mod:`trajlib.controllers`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import brentq
+
+from .controllers.base import Controller, Observation
+from .errors import ParameterError
+from .noise import NoiseModel, NoiseSource
+from .params import GaitTarget, HopperParams, check_positive
+from .phases import (
+    FLIGHT_DIM,
+    PHASE_CODES,
+    ContactModel,
+    phase_table,
+    stance_derivative,
+    stance_forces,
+)
+
+__all__ = [
+    "DEFAULT_DT",
+    "FAILURE_REASONS",
+    "FailureLimits",
+    "SimConfig",
+    "InitialState",
+    "SimRecord",
+    "apex_state",
+    "rk4_step",
+    "integrate_fixed",
+    "simulate",
+    "record_channels",
+    "RECORD_SCHEMA_VERSION",
+]
+
+DEFAULT_DT = 1e-4  # s, the paper's time step
+EVENT_XTOL = 1e-13  # s, absolute tolerance of the event time
+RECORD_SCHEMA_VERSION = 1
+FAILURE_REASONS = (
+    "fall",  # CoM height below the limit
+    "slip",  # |tangential| > μ·normal with the normal force above the deadband
+    "leg_length",  # l < l_min in stance
+    "leg_angle",  # |γ| above the limit
+    "attitude",  # |ψ| above the limit
+    "no_touchdown",  # flight lasted longer than the limit
+    "stuck_in_stance",  # stance lasted longer than the limit
+    "nonfinite",  # the state is no longer finite
+)
+
+
+@dataclass(frozen=True)
+class FailureLimits:
+    """Limits whose violation ends a run with a named reason (see :data:`FAILURE_REASONS`).
+
+    Attributes
+    ----------
+    fall_height : float
+        Minimum CoM height, m.
+    gamma_max : float
+        Maximum |γ|, rad.
+    psi_max : float
+        Maximum |ψ|, rad.
+    slip_deadband : float
+        Normal force (fraction of m·g) under which the friction ratio is not checked: at
+        both ends of stance it is 0/0.
+    max_flight_time, max_stance_time : float
+        Longest flight and stance, s.
+    """
+
+    fall_height: float = 0.2  # m
+    gamma_max: float = 1.0  # rad
+    psi_max: float = 0.5  # rad
+    slip_deadband: float = 0.05  # 1 (of m·g)
+    max_flight_time: float = 3.0  # s
+    max_stance_time: float = 1.5  # s
+
+    def __post_init__(self) -> None:
+        for name in asdict(self):
+            object.__setattr__(self, name, check_positive(f"limits.{name}", getattr(self, name)))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Run options.
+
+    Attributes
+    ----------
+    dt : float
+        Control and RK4 step, s.
+    hops : int
+        The run ends at the apex after the ``hops``-th liftoff.
+    t_max : float or None
+        Hard stop, s (default: 3 s per hop).
+    limits : FailureLimits
+    contact : ContactModel
+    """
+
+    dt: float = DEFAULT_DT
+    hops: int = 10
+    t_max: float | None = None
+    limits: FailureLimits = field(default_factory=FailureLimits)
+    contact: ContactModel = field(default_factory=ContactModel)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "dt", check_positive("dt", self.dt))
+        if int(self.hops) < 1:
+            raise ParameterError("hops", self.hops, "must be >= 1")
+        object.__setattr__(self, "hops", int(self.hops))
+
+    @property
+    def horizon(self) -> float:
+        return self.t_max if self.t_max is not None else 3.0 * self.hops
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Where a run starts: a phase name and its continuous state (see :mod:`trajlib.phases`)."""
+
+    phase: str
+    x: tuple
+
+    def __post_init__(self) -> None:
+        if self.phase not in PHASE_CODES:
+            raise ParameterError("initial.phase", self.phase, f"must be one of {tuple(PHASE_CODES)}")
+        x = tuple(float(v) for v in self.x)
+        if not all(math.isfinite(v) for v in x):
+            raise ParameterError("initial.x", x, "must be finite")
+        object.__setattr__(self, "x", x)
+
+
+def apex_state(y: float, dx: float, gamma: float = 0.0, dgamma: float = 0.0,
+               psi: float = 0.0, dpsi: float = 0.0, x: float = 0.0) -> InitialState:
+    """A flight state at the apex (ẏ = 0), starting in ``descent``.
+
+    Parameters
+    ----------
+    y : float
+        Apex height, m.
+    dx : float
+        Forward speed, m/s.
+    gamma, dgamma, psi, dpsi : float
+        Leg and body angles (rad) and rates (rad/s).
+    """
+    return InitialState("descent", (x, y, dx, 0.0, gamma, dgamma, psi, dpsi))
+
+
+# --- integration ----------------------------------------------------------------------
+
+
+def rk4_step(f, x, u, h: float, params: HopperParams) -> list:
+    """One classical Runge–Kutta step of ẋ = f(x, u) with u held, error O(h⁵).
+
+    Parameters
+    ----------
+    f : callable
+        ``f(x, u, params) -> sequence``.
+    x : sequence of float
+    u : sequence of float
+    h : float
+        Step, s.
+    """
+    k1 = f(x, u, params)
+    k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u, params)
+    k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u, params)
+    k4 = f([a + h * b for a, b in zip(x, k3)], u, params)
+    h6 = h / 6.0
+    return [a + h6 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+
+
+def integrate_fixed(f, x0, u, dt: float, n_steps: int, params: HopperParams) -> np.ndarray:
+    """``n_steps`` RK4 steps from ``x0`` with a constant input; states (n_steps + 1, n)."""
+    out = [list(map(float, x0))]
+    x = out[0]
+    for _ in range(int(n_steps)):
+        x = rk4_step(f, x, u, dt, params)
+        out.append(x)
+    return np.array(out)
+
+
+# --- failures -------------------------------------------------------------------------
+
+
+def _failure(contact: str, x, u, params: HopperParams, lim: FailureLimits) -> str | None:
+    """Name of the violated limit at state ``x`` (see :data:`FAILURE_REASONS`), or None."""
+    if not all(math.isfinite(v) for v in x):
+        return "nonfinite"
+    if contact == "flight":
+        y, gam, psi = x[1], x[4], x[6]
+    else:
+        l, gam, psi = x[0], x[1], x[4]
+        if l < params.l_min:
+            return "leg_length"
+        y = l * math.cos(gam)
+        _, n, t = stance_forces(x, u, params)
+        if n > lim.slip_deadband * params.m * params.g and abs(t) > params.mu * n:
+            return "slip"
+    if y < lim.fall_height:
+        return "fall"
+    if abs(gam) > lim.gamma_max:
+        return "leg_angle"
+    if abs(psi) > lim.psi_max:
+        return "attitude"
+    return None
+
+
+# --- the record -----------------------------------------------------------------------
+
+
+@dataclass
+class SimRecord:
+    """Everything a run produced.
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+        Row times, s. Around a contact change there are two rows at the event time: the
+        state before the reset (old phase) and after it (new phase).
+    phase : ndarray of int, shape (n,)
+        Phase code per row (:data:`trajlib.phases.PHASE_CODES`).
+    state : ndarray, shape (n, 8)
+        Continuous state per row, in its phase's layout (stance rows padded with 0).
+    u : ndarray, shape (n, 2)
+        Input [F_act (N), τ (N·m)] applied over the step that starts at the row,
+        actuator noise included.
+    events : list of dict
+        ``kind``, ``t``, ``row`` (first row of the new phase, or the row before a
+        marker), ``state`` (located state before the reset, length 8) and the numbers
+        the controller returned.
+    failure : dict or None
+        ``reason`` (one of :data:`FAILURE_REASONS`), ``t`` and ``phase``.
+    meta : dict
+        Parameters, configuration, noise, seed, controller summary, wall time.
+    """
+
+    t: np.ndarray
+    phase: np.ndarray
+    state: np.ndarray
+    u: np.ndarray
+    events: list
+    failure: dict | None
+    meta: dict
+
+    @property
+    def params(self) -> HopperParams:
+        return HopperParams(**self.meta["params"])
+
+    @property
+    def hops(self) -> int:
+        return sum(1 for e in self.events if e["kind"] == "liftoff")
+
+    def events_of(self, kind: str) -> list:
+        return [e for e in self.events if e["kind"] == kind]
+
+    def channels(self) -> dict[str, np.ndarray]:
+        """Every channel per row; see :func:`record_channels`."""
+        return record_channels(self)
+
+    def save(self, path) -> Path:
+        """Write an NPZ file (schema :data:`RECORD_SCHEMA_VERSION`)."""
+        path = Path(path)
+        keys = sorted({k for e in self.events for k in e} - {"kind", "state"})
+        ev = {f"event_{k}": np.array([float(e.get(k, np.nan)) for e in self.events]) for k in keys}
+        np.savez_compressed(
+            path,
+            schema_version=np.array(RECORD_SCHEMA_VERSION),
+            t=self.t, phase=self.phase, state=self.state, u=self.u,
+            event_kind=np.array([e["kind"] for e in self.events], dtype="U16"),
+            event_state=np.array([e["state"] for e in self.events]).reshape(-1, FLIGHT_DIM),
+            failure=np.array(json.dumps(self.failure)),
+            meta=np.array(json.dumps(self.meta)),
+            **ev,
+        )
+        return path
+
+    @classmethod
+    def load(cls, path) -> SimRecord:
+        """Read a file written by :meth:`save`."""
+        with np.load(Path(path), allow_pickle=False) as z:
+            version = int(z["schema_version"])
+            if version != RECORD_SCHEMA_VERSION:
+                raise ParameterError("schema_version", version,
+                                     f"is expected to be {RECORD_SCHEMA_VERSION}")
+            keys = [k[6:] for k in z.files if k.startswith("event_") and k not in
+                    ("event_kind", "event_state")]
+            events = []
+            for i, kind in enumerate(z["event_kind"]):
+                e = {"kind": str(kind), "state": z["event_state"][i].tolist()}
+                for k in keys:
+                    v = float(z[f"event_{k}"][i])
+                    if not math.isnan(v):
+                        e[k] = int(v) if k == "row" else v
+                events.append(e)
+            return cls(z["t"], z["phase"], z["state"], z["u"], events,
+                       json.loads(str(z["failure"])), json.loads(str(z["meta"])))
+
+
+def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
+    """Named channels per row, computed in one vectorised pass.
+
+    Returns
+    -------
+    dict
+        ``t`` (s), ``stance`` (bool), ``x``, ``y`` (m), ``dx``, ``dy`` (m/s), ``l`` (m),
+        ``dl`` (m/s), ``ddl`` (m/s², 0 in flight), ``gamma`` (rad), ``dgamma`` (rad/s),
+        ``ddgamma`` (rad/s²), ``psi`` (rad), ``dpsi`` (rad/s), ``tau`` (N·m), ``F_act``
+        (N), ``F`` (total leg force, N, 0 in flight), ``grf_n``, ``grf_t`` (ground
+        force, N, 0 in flight), ``x_foot`` (m, NaN in flight).
+    """
+    p = rec.params
+    S, u = rec.state.T, rec.u.T
+    st = rec.phase >= PHASE_CODES["loading"]
+    out = {"t": rec.t, "stance": st}
+    with np.errstate(all="ignore"):  # flight rows are not stance states; masked below
+        sd = stance_derivative(S[:7], u, p)
+        F, N, T = stance_forces(S[:7], u, p)
+    l = np.where(st, S[0], p.l0)
+    gam = np.where(st, S[1], S[4])
+    dl = np.where(st, S[2], 0.0)
+    dgam = np.where(st, S[3], S[5])
+    s, c = np.sin(gam), np.cos(gam)
+    xf = np.where(st, S[6], np.nan)
+    out["x"] = np.where(st, S[6] - l * s, S[0])
+    out["y"] = np.where(st, l * c, S[1])
+    out["dx"] = np.where(st, -dl * s - l * dgam * c, S[2])
+    out["dy"] = np.where(st, dl * c - l * dgam * s, S[3])
+    out["l"], out["dl"] = l, dl
+    out["ddl"] = np.where(st, sd[2], 0.0)
+    out["gamma"], out["dgamma"] = gam, dgam
+    out["ddgamma"] = np.where(st, sd[3], u[1] / p.J_leg)
+    out["psi"] = np.where(st, S[4], S[6])
+    out["dpsi"] = np.where(st, S[5], S[7])
+    out["tau"], out["F_act"] = u[1], np.where(st, u[0], 0.0)
+    out["F"] = np.where(st, F, 0.0)
+    out["grf_n"], out["grf_t"] = np.where(st, N, 0.0), np.where(st, T, 0.0)
+    out["x_foot"] = xf
+    return out
+
+
+# --- the run --------------------------------------------------------------------------
+
+
+def _observe(phase, x, t, params, noise: NoiseSource) -> Observation:
+    m = phase.measure(x, params)
+    if not noise.silent:
+        m = [a + b for a, b in zip(m, noise.measurement())]
+    return Observation(t, phase.contact == "stance", *m)
+
+
+def _locate(phase, guard, x, u, h: float, params) -> tuple[float, list]:
+    """Fraction of the step at which ``guard`` fires, and the state there."""
+    f = phase.derivative
+
+    def g(s):
+        return guard.value(rk4_step(f, x, u, s, params), u, params)
+
+    s = brentq(g, 0.0, h, xtol=EVENT_XTOL) if g(h) != 0 else h
+    return s, rk4_step(f, x, u, s, params)
+
+
+def simulate(
+    controller: Controller,
+    params: HopperParams | None = None,
+    config: SimConfig | None = None,
+    noise: NoiseModel | None = None,
+    seed: int = 0,
+    initial: InitialState | None = None,
+    gait: GaitTarget | None = None,
+) -> SimRecord:
+    """Run the closed loop.
+
+    Parameters
+    ----------
+    controller : Controller
+    params : HopperParams, optional
+        The plant.
+    config : SimConfig, optional
+    noise : NoiseModel, optional
+        Default: no noise.
+    seed : int
+        Seed of the noise generator.
+    initial : InitialState, optional
+        Default: the apex of the desired gait with the leg at the nominal touchdown angle.
+    gait : GaitTarget, optional
+        Only used for the default initial state.
+
+    Returns
+    -------
+    SimRecord
+        Ends at the apex after ``config.hops`` liftoffs, at a failure (``failure`` set),
+        or at ``config.horizon``.
+    """
+    params = params or HopperParams()
+    config = config or SimConfig()
+    noise = noise or NoiseModel().scaled(0.0)
+    if initial is None:
+        from .boundary import nominal_touchdown
+
+        gait = gait or GaitTarget()
+        initial = apex_state(gait.apex, gait.dx, nominal_touchdown(params, gait).gamma)
+    table = phase_table(params, config.contact)
+    src = NoiseSource(noise, seed, config.dt)
+    dt, lim = config.dt, config.limits
+    wall0 = time.perf_counter()
+
+    phase = table[initial.phase]
+    x = list(initial.x)
+    t = 0.0
+    t_phase = 0.0
+    rows: list = []
+    events: list = []
+    failure = None
+    liftoffs = 0
+    pad = [0.0] * (FLIGHT_DIM - len(x))
+    obs = _observe(phase, x, t, params, src)
+    events.append({"kind": "start", "t": t, "row": 0, "state": x + pad,
+                   **controller.start(obs, dt)})
+    while t < config.horizon:
+        obs = _observe(phase, x, t, params, src)
+        cmd = controller.command(obs)
+        if not src.silent:
+            e = src.process()
+            cmd = (cmd[0] + e[0], cmd[1] + e[1])
+        rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
+        x_new = rk4_step(phase.derivative, x, cmd, dt, params)
+        hit = None
+        for guard in phase.guards:
+            if guard.value(x, cmd, params) < 0 <= guard.value(x_new, cmd, params):
+                s, x_e = _locate(phase, guard, x, cmd, dt, params)
+                if guard.enabled is not None and not guard.enabled(x_e, cmd, params):
+                    continue
+                if hit is None or s < hit[0]:
+                    hit = (s, x_e, guard)
+        if hit is None:
+            x, t = x_new, t + dt
+        else:
+            s, x_e, guard = hit
+            ev = {"kind": guard.name, "t": t + s, "row": len(rows), "state": list(x_e) + pad}
+            if guard.reset is None:  # marker: same dynamics, keep the step
+                x, t = x_new, t + dt
+                phase = table[guard.target]
+                events.append(ev)
+                if guard.name == "apex" and liftoffs >= config.hops:
+                    break
+                continue
+            t = t + s
+            rows.append((t, phase.code, *x_e, *pad, cmd[0], cmd[1]))
+            ev["row"] = len(rows)
+            x = list(guard.reset(x_e, params))
+            phase = table[guard.target]
+            pad = [0.0] * (FLIGHT_DIM - len(x))
+            t_phase = t
+            obs = _observe(phase, x, t, params, src)
+            if phase.contact == "stance":
+                ev.update(controller.on_touchdown(obs))
+            else:
+                liftoffs += 1
+                ev.update(controller.on_liftoff(obs))
+            events.append(ev)
+        reason = _failure(phase.contact, x, cmd, params, lim)
+        if reason is None and t - t_phase > (lim.max_flight_time if phase.contact == "flight"
+                                             else lim.max_stance_time):
+            reason = "no_touchdown" if phase.contact == "flight" else "stuck_in_stance"
+        if reason is not None:
+            failure = {"reason": reason, "t": t, "phase": phase.name}
+            break
+    obs = _observe(phase, x, t, params, src)
+    cmd = controller.command(obs)
+    rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
+    arr = np.array(rows, dtype=float)
+    meta = {
+        "params": params.to_dict(),
+        "config": {"dt": dt, "hops": config.hops, "horizon": config.horizon,
+                   "limits": asdict(lim), "contact": asdict(config.contact)},
+        "noise": noise.to_dict(),
+        "seed": int(seed),
+        "initial": {"phase": initial.phase, "x": list(initial.x)},
+        "controller": {"name": controller.name, **controller.summary()},
+        "wall_time": time.perf_counter() - wall0,
+    }
+    return SimRecord(arr[:, 0], arr[:, 1].astype(np.int8), arr[:, 2:2 + FLIGHT_DIM],
+                     arr[:, 2 + FLIGHT_DIM:], events, failure, meta)
