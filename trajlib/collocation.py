@@ -45,9 +45,10 @@ __all__ = [
     "DEGREES",
 ]
 
-DEGREES = (20, 28, 40, 56, 64)  # polynomial degrees tried in turn
+DEGREES = (16, 28, 40, 56, 64)  # polynomial degrees tried in turn
 MAX_NEWTON = 25  # Newton iterations per degree
 NEWTON_STEP_TOL = 1e-10  # converged when max |Δx| / (1 + |x|) falls below this
+QUADRATIC_STOP = 1e-6  # a full step this small ends the iteration (error ~ step²)
 MAX_HALVINGS = 10  # line-search step halvings
 # The dense Newton systems are a few hundred unknowns: one BLAS thread is fastest, and
 # several threads oversubscribe the cores when solves already run in parallel processes.
@@ -331,7 +332,10 @@ def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
             return Z, T, it, False, "line search failed"
         x = x_new
         Z, T = unpack(x)
-        r, A = _assemble(disc, rhs, jac, lv, rv, Z, T, terminal)
-        if alpha * step < NEWTON_STEP_TOL:
+        if alpha == 1.0 and step < QUADRATIC_STOP:
+            # Newton converges quadratically here: the error left is about step², far
+            # below NEWTON_STEP_TOL, so one more factorisation would only confirm it.
+            # (The residual check on the θ-midpoints still guards the result.)
             return Z, T, it, True, "converged"
+        r, A = _assemble(disc, rhs, jac, lv, rv, Z, T, terminal)
     return Z, T, MAX_NEWTON, False, "Newton iteration did not converge"
