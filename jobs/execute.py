@@ -63,7 +63,7 @@ def _dask(
         for t in tasks:
             key = f"hopper-shard-{spec.sha256[:16]}-{t.name}"  # same key = same task
             futures[client.submit(solve_shard, spec_future, t, key=key, retries=DASK_RETRIES)] = t
-        for fut in dask_completed(list(futures)):
+        for fut in dask_completed(list(futures), loop=client.loop):
             task = futures.pop(fut)
             result = fut.result()
             fut.release()
