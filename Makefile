@@ -13,11 +13,17 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(BIN)/hopper-library build default --out out/library/default.h5
+	$(BIN)/hopper-library validate out/library/default.h5
 	$(BIN)/hopper-demo --out out/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check trajlib jobs bench tests
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_solver.py
