@@ -38,6 +38,19 @@ def test_uniform_sampling_and_channels(solved):
     np.testing.assert_allclose(ch["ddpsi"], -ch["tau"] / p.I_b)
 
 
+@pytest.mark.parametrize("phase", ["stance", "flight"])
+def test_body_jerk_is_the_derivative_of_body_acceleration(solved, params, phase):
+    if phase == "stance":
+        traj = solved.trajectory
+    else:
+        lo = tl.LiftoffState(gamma=-0.09, dgamma=-0.36, dx=0.4, dy=2.43)
+        traj = tl.plan_flight(lo, 0.1, params).trajectory
+    t = np.linspace(0.01, 0.99, 50) * traj.duration
+    h = 1e-6 * traj.duration
+    fd = (traj("ddpsi", t + h) - traj("ddpsi", t - h)) / (2 * h)
+    np.testing.assert_allclose(traj("dddpsi", t), fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)))
+
+
 def test_sampled_backend_reproduces_spline(solved):
     traj = solved.trajectory
     sampled = traj.resampled(tl.DEFAULT_SAMPLES)

@@ -31,6 +31,7 @@ __all__ = [
     "u2_gradient",
     "u2_hessian",
     "phase_inputs",
+    "phase_input_rate",
 ]
 
 
@@ -199,6 +200,23 @@ def effort_hessian(Y, params: HopperParams):
     H2 = u2_hessian(Y, params) / params.l0
     outer = np.einsum("i...,j...->ij...", ga1, ga1) + np.einsum("i...,j...->ij...", ga2, ga2)
     return 2 * (outer + a1 * H1 + a2 * H2)
+
+
+def phase_input_rate(phase: str, Y, jerk, params: HopperParams):
+    """Time derivative of u2, m²/s³, from the flat state and the jerk of γ.
+
+    Stance: u̇2 = l²γ⃛ + 4 l l̇ γ̈ + 2 (l̇² + l l̈) γ̇ − g (l̇ sin γ + l γ̇ cos γ).
+    Flight: u̇2 = J_leg γ⃛ / m. Gives the body's ψ⃛ = −(m/I_b)·u̇2.
+    """
+    if phase == "flight":
+        return params.J_leg * np.asarray(jerk[1], dtype=float) / params.m
+    l, gam, dl, dgam, ddl, ddgam = Y
+    return (
+        l**2 * jerk[1]
+        + 4 * l * dl * ddgam
+        + 2 * (dl**2 + l * ddl) * dgam
+        - params.g * (dl * np.sin(gam) + l * dgam * np.cos(gam))
+    )
 
 
 def phase_inputs(phase: str, Y, params: HopperParams):

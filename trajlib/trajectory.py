@@ -23,7 +23,7 @@ from typing import Protocol
 import numpy as np
 
 from .errors import ExtrapolationError, ParameterError
-from .flatness import ground_reaction, phase_inputs
+from .flatness import ground_reaction, phase_input_rate, phase_inputs
 from .params import HopperParams, check_positive
 from .quintic import quintic_coefficients, quintic_eval
 
@@ -55,6 +55,7 @@ CHANNEL_UNITS = {
     "psi": "rad",
     "dpsi": "rad/s",
     "ddpsi": "rad/s^2",
+    "dddpsi": "rad/s^3",
     "u1": "m/s^2",
     "u2": "m^2/s^2",
     "F": "N",
@@ -305,6 +306,7 @@ class Trajectory:
         out["psi"] = self.psi0 + att[0]
         out["dpsi"] = att[1] / self.duration
         out["ddpsi"] = -p.m / p.I_b * u2
+        out["dddpsi"] = -p.m / p.I_b * phase_input_rate(self.phase, Y, d[:, 3], p)
         out["u1"], out["u2"] = u1, u2
         out["F"], out["tau"] = p.m * u1, p.m * u2
         if self.phase == "stance":
