@@ -37,6 +37,7 @@ __all__ = [
 ]
 
 SPACING_RTOL = 1e-6  # relative tolerance on a stencil's sample spacing
+MISMATCH_TOL = 1e-3  # s, plan/plant timing mismatch counted in the run totals
 DEFAULT_SETTLE_HOPS = 10  # hops skipped before the tracking statistics
 APEX_COMPONENTS = ("y", "dx", "gamma", "dgamma", "psi", "dpsi")
 FD_STEPS = (1e-4, 1e-4, 1e-4, 1e-3, 1e-4, 1e-3)  # central-difference steps, units of each
@@ -51,7 +52,8 @@ def contact_segments(rec: SimRecord) -> list[tuple[int, int, str]]:
     st = _stance_rows(rec)
     cut = np.flatnonzero(st[1:] != st[:-1]) + 1
     edges = np.concatenate([[0], cut, [st.size]])
-    return [(int(a), int(b), "stance" if st[a] else "flight") for a, b in zip(edges[:-1], edges[1:])]
+    return [(int(a), int(b), "stance" if st[a] else "flight")
+            for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 def leg_angle_jerk(rec: SimRecord, channels: dict | None = None) -> list[dict]:
@@ -179,8 +181,11 @@ def run_totals(rec: SimRecord) -> dict:
         v = [e["solve_time"] for e in rec.events_of(kind) if "solve_time" in e]
         out[f"compute_{kind}"] = ({"count": len(v), "median_s": float(np.median(v)),
                                    "max_s": float(np.max(v))} if v else {"count": 0})
-    for key in ("cut", "overrun", "late", "fallback"):
-        out[f"n_{key}"] = sum(1 for e in rec.events if e.get(key, 0) > 0)
+    for key in ("cut", "overrun", "late"):
+        v = [e[key] for e in rec.events if key in e]
+        out[f"n_{key}"] = sum(1 for x in v if x > MISMATCH_TOL)
+        out[f"max_{key}_s"] = float(max(v)) if v else 0.0
+    out["n_fallback"] = sum(1 for e in rec.events if e.get("fallback", 0) > 0)
     return out
 
 

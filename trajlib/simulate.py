@@ -138,7 +138,8 @@ class InitialState:
 
     def __post_init__(self) -> None:
         if self.phase not in PHASE_CODES:
-            raise ParameterError("initial.phase", self.phase, f"must be one of {tuple(PHASE_CODES)}")
+            raise ParameterError("initial.phase", self.phase,
+                                 f"must be one of {tuple(PHASE_CODES)}")
         x = tuple(float(v) for v in self.x)
         if not all(math.isfinite(v) for v in x):
             raise ParameterError("initial.x", x, "must be finite")
@@ -177,11 +178,12 @@ def rk4_step(f, x, u, h: float, params: HopperParams) -> list:
         Step, s.
     """
     k1 = f(x, u, params)
-    k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u, params)
-    k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u, params)
-    k4 = f([a + h * b for a, b in zip(x, k3)], u, params)
+    k2 = f([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], u, params)
+    k3 = f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, params)
+    k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], u, params)
     h6 = h / 6.0
-    return [a + h6 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+    return [a + h6 * (b + 2.0 * c + 2.0 * d + e)
+            for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)]
 
 
 def integrate_fixed(f, x0, u, dt: float, n_steps: int, params: HopperParams) -> np.ndarray:
@@ -198,8 +200,12 @@ def integrate_fixed(f, x0, u, dt: float, n_steps: int, params: HopperParams) -> 
 
 
 def _failure(contact: str, x, u, params: HopperParams, lim: FailureLimits) -> str | None:
-    """Name of the violated limit at state ``x`` (see :data:`FAILURE_REASONS`), or None."""
-    if not all(math.isfinite(v) for v in x):
+    """Name of the violated limit at state ``x`` (see :data:`FAILURE_REASONS`), or None.
+
+    ``u`` is the input that acted on ``x``; ``None`` right after a reset (the new phase's
+    first command is not known yet), which skips the force-based slip test.
+    """
+    if not math.isfinite(math.fsum(x)):
         return "nonfinite"
     if contact == "flight":
         y, gam, psi = x[1], x[4], x[6]
@@ -208,7 +214,7 @@ def _failure(contact: str, x, u, params: HopperParams, lim: FailureLimits) -> st
         if l < params.l_min:
             return "leg_length"
         y = l * math.cos(gam)
-        _, n, t = stance_forces(x, u, params)
+        _, n, t = stance_forces(x, u, params) if u is not None else (0.0, 0.0, 0.0)
         if n > lim.slip_deadband * params.m * params.g and abs(t) > params.mu * n:
             return "slip"
     if y < lim.fall_height:
@@ -359,7 +365,7 @@ def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
 def _observe(phase, x, t, params, noise: NoiseSource) -> Observation:
     m = phase.measure(x, params)
     if not noise.silent:
-        m = [a + b for a, b in zip(m, noise.measurement())]
+        m = [a + b for a, b in zip(m, noise.measurement(), strict=True)]
     return Observation(t, phase.contact == "stance", *m)
 
 
@@ -447,6 +453,7 @@ def simulate(
                     continue
                 if hit is None or s < hit[0]:
                     hit = (s, x_e, guard)
+        u_check = cmd
         if hit is None:
             x, t = x_new, t + dt
         else:
@@ -466,6 +473,7 @@ def simulate(
             phase = table[guard.target]
             pad = [0.0] * (FLIGHT_DIM - len(x))
             t_phase = t
+            u_check = None
             obs = _observe(phase, x, t, params, src)
             if phase.contact == "stance":
                 ev.update(controller.on_touchdown(obs))
@@ -473,7 +481,7 @@ def simulate(
                 liftoffs += 1
                 ev.update(controller.on_liftoff(obs))
             events.append(ev)
-        reason = _failure(phase.contact, x, cmd, params, lim)
+        reason = _failure(phase.contact, x, u_check, params, lim)
         if reason is None and t - t_phase > (lim.max_flight_time if phase.contact == "flight"
                                              else lim.max_stance_time):
             reason = "no_touchdown" if phase.contact == "flight" else "stuck_in_stance"

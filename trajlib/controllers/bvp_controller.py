@@ -26,9 +26,10 @@ body angle at the next touchdown moves a fraction ``attitude_gain`` of the way t
   liftoff (``overrun``).
 - The plant lifts off before the stance plan ends: the rest of the plan is dropped and the
   flight is planned from the measured liftoff state (``cut``: plan time left, s).
-- The flight plan ends with no touchdown: the reference is frozen at (γ_d, 0) and held by
-  the hold gains (always on, even with ``feedback=False``); the late time is reported at
-  touchdown (``late``).
+- The flight plan ends with no touchdown: for ``grace_time`` the reference continues at
+  the plan's final rate (the plan ends with γ̈ = 0, so τ stays continuous); after that it
+  is frozen at γ_d and held by the hold gains (always on, even with ``feedback=False``).
+  The late time is reported at touchdown (``late``).
 - A failed stance solve falls back to the closed-form stance at the free-time optimum
   (``fallback`` = 1).
 """
@@ -82,6 +83,9 @@ class FeedbackGains:
         Time constant of the low-pass filter on the errors, s.
     kp_hold, kd_hold : float
         Leg-angle hold after the flight plan ends, 1/s² and 1/s.
+    grace_time : float
+        For this long after the flight plan ends the reference continues at the plan's
+        final rate (the plan ends with γ̈ = 0, so the torque stays continuous), s.
     """
 
     kp_l: float = 100.0  # 1/s²
@@ -93,10 +97,11 @@ class FeedbackGains:
     filter_time: float = 0.01  # s
     kp_hold: float = 400.0  # 1/s²
     kd_hold: float = 40.0  # 1/s
+    grace_time: float = 0.02  # s
 
     def __post_init__(self) -> None:
         for name in ("kp_l", "kd_l", "kp_gamma", "kd_gamma", "kp_psi", "kd_psi", "kp_hold",
-                     "kd_hold"):
+                     "kd_hold", "grace_time"):
             object.__setattr__(self, name, check_positive(f"gains.{name}", getattr(self, name),
                                                           allow_zero=True))
         object.__setattr__(self, "filter_time",
@@ -162,17 +167,20 @@ class BVPControllerConfig:
 class _Plan:
     """A phase plan sampled on a uniform grid, interpolated linearly in time."""
 
-    def __init__(self, t0: float, duration: float, values: dict[str, np.ndarray]):
+    def __init__(self, t0: float, duration: float, values: dict[str, np.ndarray], names):
         self.t0, self.T = t0, duration
         self.n = next(iter(values.values())).size
         self.h = duration / (self.n - 1)
-        self.cols = {k: v.tolist() for k, v in values.items()}
+        self.names = tuple(names)
+        self.rows = np.stack([values[k] for k in self.names], axis=1).tolist()
 
-    def at(self, t: float, names) -> list[float]:
+    def at(self, t: float) -> list[float]:
+        """Values of ``names`` at time t (clamped to the plan's span)."""
         r = (t - self.t0) / self.h
         i = min(max(int(r), 0), self.n - 2)
         w = min(max(r - i, 0.0), 1.0)
-        return [(1.0 - w) * self.cols[k][i] + w * self.cols[k][i + 1] for k in names]
+        a, b = self.rows[i], self.rows[i + 1]
+        return [x + w * (y - x) for x, y in zip(a, b, strict=True)]
 
 
 class BVPController(Controller):
@@ -266,7 +274,7 @@ class BVPController(Controller):
 
     def _sample(self, traj, t0: float) -> _Plan:
         ts = np.linspace(0.0, traj.duration, PLAN_SAMPLES)
-        return _Plan(t0, traj.duration, traj.evaluate(ts, _PLAN_CHANNELS))
+        return _Plan(t0, traj.duration, traj.evaluate(ts, _PLAN_CHANNELS), _PLAN_CHANNELS)
 
     def on_touchdown(self, obs: Observation) -> dict:
         info = {}
@@ -325,7 +333,7 @@ class BVPController(Controller):
         d = quintic_eval(np.asarray(coef)[:, None], s, order=2)
         gam, dgam, ddgam = d[0], d[1] / T, d[2] / T**2
         values = {"gamma": gam, "dgamma": dgam, "tau": p.J_leg * ddgam}
-        self.plan = _Plan(obs.t, T, values)
+        self.plan = _Plan(obs.t, T, values, ("gamma", "dgamma", "tau"))
         elapsed = time.perf_counter() - t0
         self.solves.append({"kind": "flight", "t": obs.t, "success": True, "status": 0,
                             "time": elapsed, "solver_time": elapsed, "duration": T})
@@ -340,7 +348,7 @@ class BVPController(Controller):
         if tf == 0.0:
             return errors
         a = self.dt / (tf + self.dt)
-        self._ef = [f + a * (e - f) for f, e in zip(self._ef, errors)]
+        self._ef = [f + a * (e - f) for f, e in zip(self._ef, errors, strict=True)]
         return self._ef
 
     def command(self, obs: Observation) -> tuple[float, float]:
@@ -349,7 +357,7 @@ class BVPController(Controller):
         if obs.stance:
             if plan is None or obs.t > plan.t0 + plan.T:
                 return 0.0, 0.0  # the plan has run out: passive leg until liftoff
-            F, tau, l, dl, gam, dgam, psi, dpsi = plan.at(obs.t, _PLAN_CHANNELS)
+            F, tau, l, dl, gam, dgam, psi, dpsi = plan.at(obs.t)
             if not fb:
                 return F, tau
             e = self._filter([obs.l - l, obs.dl - dl, obs.gamma - gam, obs.dgamma - dgam,
@@ -358,10 +366,15 @@ class BVPController(Controller):
             tau -= p.m * l * l * (g.kp_gamma * e[2] + g.kd_gamma * e[3])
             tau += g.kp_psi * e[4] + g.kd_psi * e[5]
             return F, tau
-        if plan is None or obs.t > plan.t0 + plan.T:  # flight plan over, no touchdown yet
+        if plan is None or obs.t > plan.t0 + plan.T + g.grace_time:
+            # flight plan over, no touchdown yet: hold the touchdown angle
             return 0.0, -p.J_leg * (g.kp_hold * (obs.gamma - self.gamma_d)
                                     + g.kd_hold * obs.dgamma)
-        gam, dgam, tau = plan.at(obs.t, ("gamma", "dgamma", "tau"))
+        if obs.t > plan.t0 + plan.T:  # grace: the plan ends with γ̈ = 0, continue its rate
+            gam = self.gamma_d + self.dgamma_td * (obs.t - plan.t0 - plan.T)
+            dgam, tau = self.dgamma_td, 0.0
+        else:
+            gam, dgam, tau = plan.at(obs.t)
         if not fb:
             return 0.0, tau
         e = self._filter([0.0, 0.0, obs.gamma - gam, obs.dgamma - dgam, 0.0, 0.0])

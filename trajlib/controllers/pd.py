@@ -22,7 +22,7 @@ k_ẋ = 0.05 s over-corrects). The defaults here were hand-tuned for 50 stable h
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from ..params import GaitTarget, HopperParams, check_finite, check_positive
 from ..placement import foot_placement

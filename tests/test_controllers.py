@@ -1,0 +1,126 @@
+"""Controllers: 50-hop stability, BVP tracking, jerk against the PD, plan/plant mismatch."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from sim_runs import LONG_HOPS, NOISE_SEED, NOISY_HOPS, run
+
+import trajlib as tl
+from trajlib.controllers import BVPController, BVPControllerConfig, PDController
+from trajlib.metrics import jerk_stats, run_totals, tracking
+from trajlib.simulate import SimConfig, simulate
+
+# Documented bounds (docs/simulator.md), noise-free, after the first 10 hops.
+TOUCHDOWN_ANGLE_BOUND = 1e-3  # rad, every hop
+APEX_HEIGHT_BOUND = 1e-3  # m
+APEX_SPEED_BOUND = 1e-3  # m/s
+PSI_BOUND = 0.05  # rad, |ψ| over 50 hops
+MISMATCH_MIN = 1e-3  # s, a mismatch counts when the timing differs by more than this
+
+
+@pytest.mark.parametrize("name", ["pd", "bvp"])
+def test_fifty_hops_without_failure(name):
+    rec = run(name)
+    assert rec.failure is None
+    assert rec.hops == LONG_HOPS
+
+
+def test_bvp_reaches_touchdown_angle():
+    err = np.abs(tracking(run("bvp"))["touchdown_angle_error"]["values"])
+    assert err.size == LONG_HOPS
+    assert err.max() < TOUCHDOWN_ANGLE_BOUND
+
+
+def test_bvp_tracks_apex_height_and_speed_after_ten_hops():
+    tr = tracking(run("bvp"))
+    assert tr["apex_height_error"]["max_abs_settled"] < APEX_HEIGHT_BOUND
+    assert tr["apex_speed_error"]["max_abs_settled"] < APEX_SPEED_BOUND
+
+
+def test_bvp_body_angle_bounded_over_fifty_hops():
+    tr = tracking(run("bvp"))
+    assert tr["max_abs_psi"] < PSI_BOUND
+    # and the per-hop drift has settled (the plain plan would drift ~0.034 rad per hop)
+    assert tr["psi_drift"]["max_abs_settled"] < 1e-3
+
+
+def test_bvp_solves_are_timed_and_converge():
+    tot = run_totals(run("bvp"))
+    assert tot["compute_touchdown"]["count"] == LONG_HOPS
+    assert 0 < tot["compute_touchdown"]["median_s"] < 1.0
+    assert tot["n_fallback"] == 0
+
+
+def test_pd_jerk_above_bvp_jerk_in_the_same_noisy_run():
+    pd = jerk_stats(run("pd", NOISY_HOPS, 1.0, NOISE_SEED))
+    bvp = jerk_stats(run("bvp", NOISY_HOPS, 1.0, NOISE_SEED))
+    stance = pd["stance"]["peak"] / bvp["stance"]["peak"]
+    flight = pd["flight"]["peak"] / bvp["flight"]["peak"]
+    print(f"jerk ratio PD/BVP: stance {stance:.3g}, flight {flight:.3g}")
+    # Measured 4-6x in stance, 13-20x in flight: an order of magnitude, not the paper's 1e7.
+    assert stance > 3.0
+    assert flight > 10.0
+
+
+def test_open_loop_bvp_hops():
+    cfg = BVPControllerConfig(feedback=False)
+    rec = simulate(BVPController(config=cfg), config=SimConfig(hops=5))
+    assert rec.failure is None
+    assert np.abs(tracking(rec)["touchdown_angle_error"]["values"]).max() < TOUCHDOWN_ANGLE_BOUND
+
+
+def test_paper_convention_runs():
+    cfg = BVPControllerConfig(convention="paper")
+    rec = simulate(BVPController(config=cfg), config=SimConfig(hops=3))
+    assert rec.hops >= 1  # the paper's BCs discard γ̇ at touchdown; feedback absorbs it
+
+
+@pytest.mark.parametrize(
+    ("key", "plant", "model"),
+    [
+        # softer plant spring: the stance plan ends before the plant lifts off
+        ("overrun", replace(tl.HopperParams(), k=170.0), tl.HopperParams()),
+        # stiffer plant spring: the plant lifts off before the plan ends
+        ("cut", replace(tl.HopperParams(), k=240.0), tl.HopperParams()),
+        # the model's gravity is too strong: the flight plan ends before touchdown
+        ("late", tl.HopperParams(), replace(tl.HopperParams(), g=10.3)),
+    ],
+)
+def test_plan_plant_mismatch_is_handled(key, plant, model):
+    rec = simulate(BVPController(model), plant, SimConfig(hops=3))
+    assert rec.failure is None and rec.hops == 3
+    tot = run_totals(rec)
+    assert tot[f"n_{key}"] >= 2
+    assert tot[f"max_{key}_s"] > MISMATCH_MIN
+
+
+def test_flight_hold_after_plan_end():
+    c = BVPController()
+    obs = tl.controllers.Observation(0.0, False, 0.0, 0.8, 0.4, 0.0, 0.5, 0.0, 0.0, 0.0,
+                                     0.0, 0.0)
+    c.start(obs, 1e-4)
+    T = c.plan.T
+    late = obs._replace(t=T + 1.0, gamma=c.gamma_d + 0.01)
+    _, tau = c.command(late)
+    assert tau < 0  # pushes the leg back to γ_d
+    at_target = late._replace(gamma=c.gamma_d)
+    assert c.command(at_target)[1] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_stance_plan_runs_out_goes_passive():
+    c = BVPController()
+    td = tl.nominal_touchdown(tl.HopperParams())
+    obs = tl.controllers.Observation(0.0, True, 0.0, 0.498, td.dx, td.dy, 0.5, td.gamma,
+                                     -2.46, -0.364, 0.0, 0.0)
+    c.start(obs, 1e-4)
+    assert c.command(obs._replace(t=c.plan.T + 0.01)) == (0.0, 0.0)
+
+
+def test_pd_controller_targets_raibert_angle():
+    c = PDController()
+    p = tl.HopperParams()
+    x_f = float(tl.foot_placement(0.5, 0.4, p.stance_half_period, c.gains.k_dx))
+    assert c.target_angle(0.5) == pytest.approx(np.arcsin(x_f / p.l0))

@@ -1,0 +1,187 @@
+"""Simulator: integrator order, energy, event location, resets, records, failures, seeds."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from sim_runs import run
+
+import trajlib as tl
+from trajlib.controllers import PDController
+from trajlib.controllers.base import Controller
+from trajlib.noise import NoiseModel
+from trajlib.phases import (
+    flight_derivative,
+    mechanical_energy,
+    stance_derivative,
+    stance_forces,
+)
+from trajlib.simulate import (
+    FailureLimits,
+    SimConfig,
+    SimRecord,
+    apex_state,
+    integrate_fixed,
+    rk4_step,
+    simulate,
+)
+
+RK4_ORDER_STEPS = (2e-3, 1e-3, 5e-4)  # s
+STANCE_SPAN = 0.2  # s, inside the passive stance (no event)
+
+
+class Passive(Controller):
+    """Zero inputs throughout: the passive spring-mass hopper."""
+
+    name = "passive"
+
+    def on_touchdown(self, obs):
+        return {}
+
+    def on_liftoff(self, obs):
+        return {}
+
+    def command(self, obs):
+        return 0.0, 0.0
+
+
+def _stance_x0(params):
+    b = tl.stance_boundary(tl.nominal_touchdown(params), params)
+    l, g, dl, dg = b.start[:4]
+    return [l, g, dl, dg, 0.0, 0.0, 0.0]
+
+
+def test_derivatives_agree_with_core_dynamics(params):
+    rng = np.random.default_rng(0)
+    xs = np.vstack([rng.uniform(0.3, 0.5, 5), rng.uniform(-0.3, 0.3, (3, 5)),
+                    rng.normal(size=(3, 5))])
+    u = rng.normal(size=(2, 5))
+    ours = np.array(np.broadcast_arrays(*stance_derivative(xs, u, params)))
+    core = tl.stance_rhs(xs[:4], u, params)
+    np.testing.assert_allclose(ours[:4], core, rtol=1e-13)
+    np.testing.assert_allclose(ours[5], -u[1] / params.I_b)
+    xf = rng.normal(size=(8, 5))
+    ours = np.array(np.broadcast_arrays(*flight_derivative(xf, u, params)))
+    np.testing.assert_allclose(ours, tl.flight_rhs(xf, u[1], params), rtol=1e-13)
+
+
+def test_ground_force_agrees_with_flatness(params):
+    x = _stance_x0(params)
+    x[0] = 0.4
+    u = (3.0, 0.2)
+    F, n, t = stance_forces(x, u, params)
+    ddl, ddg = stance_derivative(x, u, params)[2:4]
+    Y = np.array([x[0], x[1], x[2], x[3], ddl, ddg])
+    n_ref, t_ref = tl.ground_reaction(Y, params)
+    assert n == pytest.approx(float(n_ref), rel=1e-12)
+    assert t == pytest.approx(float(t_ref), rel=1e-12)
+
+
+def test_rk4_error_falls_16x_when_dt_halves(params):
+    x0 = _stance_x0(params)
+    ref = solve_ivp(lambda t, x: np.array(stance_derivative(x, (0.0, 0.0), params)),
+                    (0, STANCE_SPAN), x0, method="DOP853", rtol=1e-12, atol=1e-14).y[:, -1]
+    errs = []
+    for dt in RK4_ORDER_STEPS:
+        n = round(STANCE_SPAN / dt)
+        errs.append(np.max(np.abs(integrate_fixed(stance_derivative, x0, (0.0, 0.0), dt, n,
+                                                  params)[-1] - ref)))
+    ratios = [errs[i] / errs[i + 1] for i in range(len(errs) - 1)]
+    assert all(13 < r < 19 for r in ratios), (errs, ratios)
+
+
+def test_energy_conserved_through_passive_undamped_hop():
+    params = tl.HopperParams(c=0.0)
+    rec = simulate(Passive(), params, SimConfig(hops=1),
+                   initial=apex_state(0.8, 0.4, tl.nominal_touchdown(params).gamma))
+    assert rec.failure is None and rec.hops == 1
+    from trajlib.metrics import contact_segments
+
+    energies = []
+    for a, b, contact in contact_segments(rec):
+        e = mechanical_energy(contact, rec.state[a:b].T, params, include_leg=False)
+        assert np.ptp(e) < 1e-9 * e[0], contact
+        energies.append(e[0])
+    # across the resets: the CoM's energy is kept; only the spring energy left at the
+    # liftoff threshold (N = 0.01 m g, 0.5 mm short of l0) is dropped with the leg snap
+    assert energies[1] == pytest.approx(energies[0], rel=1e-12)
+    assert energies[2] == pytest.approx(energies[1], abs=1e-4)
+
+
+def test_events_are_located_inside_the_step(params):
+    rec = run("bvp", 3)
+    dt = rec.meta["config"]["dt"]
+    for e in rec.events_of("touchdown"):
+        s = e["state"]
+        assert abs(s[1] - params.l0 * math.cos(s[4])) < 1e-12  # foot height 0
+        assert not math.isclose((e["t"] / dt) % 1.0, 0.0, abs_tol=1e-9)  # off the grid
+    for e in rec.events_of("apex"):
+        assert abs(e["state"][3]) < 1e-10  # ẏ = 0
+    for e in rec.events_of("liftoff"):
+        i = e["row"] - 1
+        _, n, _ = stance_forces(rec.state[i, :7], rec.u[i], params)
+        at_l0 = abs(rec.state[i, 0] - params.l0) < 1e-12
+        assert at_l0 or abs(n - 0.01 * params.m * params.g) < 1e-8
+
+
+def test_touchdown_reset_keeps_cartesian_velocity(params):
+    rec = run("bvp", 3)
+    ch = rec.channels()
+    for e in rec.events_of("touchdown"):
+        i = e["row"]
+        assert ch["stance"][i] and not ch["stance"][i - 1]
+        for k in ("x", "y", "dx", "dy", "psi", "dpsi"):
+            assert ch[k][i] == pytest.approx(ch[k][i - 1], abs=1e-12)
+
+
+def test_record_round_trip(tmp_path):
+    rec = run("bvp", 3)
+    back = SimRecord.load(rec.save(tmp_path / "run.npz"))
+    np.testing.assert_array_equal(back.state, rec.state)
+    np.testing.assert_array_equal(back.u, rec.u)
+    np.testing.assert_array_equal(back.t, rec.t)
+    assert [e["kind"] for e in back.events] == [e["kind"] for e in rec.events]
+    assert back.events[1]["row"] == rec.events[1]["row"]
+    assert back.meta == rec.meta and back.failure == rec.failure
+
+
+def test_same_seed_same_run_bit_for_bit():
+    noise = NoiseModel()
+    a = simulate(PDController(), config=SimConfig(hops=2), noise=noise, seed=3)
+    b = simulate(PDController(), config=SimConfig(hops=2), noise=noise, seed=3)
+    c = simulate(PDController(), config=SimConfig(hops=2), noise=noise, seed=4)
+    assert a.state.tobytes() == b.state.tobytes() and a.u.tobytes() == b.u.tobytes()
+    assert a.state.shape != c.state.shape or not np.array_equal(a.state, c.state)
+
+
+@pytest.mark.parametrize(
+    ("reason", "params", "limits", "initial"),
+    [
+        ("slip", tl.HopperParams(mu=0.05), FailureLimits(), None),
+        ("attitude", tl.HopperParams(), FailureLimits(psi_max=1e-3), None),
+        ("leg_angle", tl.HopperParams(), FailureLimits(), apex_state(0.8, 0.4, 1.2)),
+        ("fall", tl.HopperParams(), FailureLimits(fall_height=0.6), None),
+        ("leg_length", tl.HopperParams(l_min=0.45), FailureLimits(), None),
+    ],
+)
+def test_failures_have_named_reasons(reason, params, limits, initial):
+    rec = simulate(PDController(params), params, replace(SimConfig(hops=3), limits=limits),
+                   initial=initial)
+    assert rec.failure is not None and rec.failure["reason"] == reason
+
+
+def test_no_touchdown_is_a_failure():
+    # a stiff leg that never lands: start very high with a short flight limit
+    rec = simulate(Passive(), config=SimConfig(hops=1, limits=FailureLimits(max_flight_time=0.2)),
+                   initial=apex_state(2.0, 0.0))
+    assert rec.failure["reason"] == "no_touchdown"
+
+
+def test_rk4_step_is_exact_for_free_flight(params):
+    x0 = [0.0, 1.0, 0.3, 2.0, 0.1, 0.5, 0.0, 0.0]
+    x = rk4_step(flight_derivative, x0, (0.0, 0.0), 0.05, params)
+    assert x[1] == pytest.approx(1.0 + 2.0 * 0.05 - 0.5 * params.g * 0.05**2, abs=1e-15)
