@@ -64,18 +64,16 @@ def main(argv=None) -> None:
         t_c = median_time(lambda pr=pr: tl.solve_stance(pr, colloc), args.repeats)
         t_b = median_time(lambda pr=pr: tl.solve_stance(pr, scipy_bvp), max(3, args.repeats // 2))
         method = "collocation" if pr.attitude is None else "solve_bvp*"
-        print(
-            f"{name:48s} {1e3 * t_c:10.1f}{'*' if method != 'collocation' else ' '}  {1e3 * t_b:10.1f} {t_b / t_c:7.1f}"
-        )
+        star = "*" if method != "collocation" else " "
+        print(f"{name:48s} {1e3 * t_c:10.1f}{star}  {1e3 * t_b:10.1f} {t_b / t_c:7.1f}")
     # Warm start: a neighbouring touchdown, as in the library's in-shard continuation.
     pr = tl.StanceProblem(boundary, params, tl.StanceCost(rho_u=RHO_U))
     seed = tl.solve_stance(pr, colloc)
     near = replace(pr, boundary=tl.stance_boundary(tl.TouchdownState(0.095, 0.42, -2.45), params))
     t_w = median_time(lambda: tl.solve_stance(near, colloc, warm_start=seed), args.repeats)
     t_cold = median_time(lambda: tl.solve_stance(near, colloc), args.repeats)
-    print(
-        f"{'stance free T, rho_u=1e4, warm-started':48s} {1e3 * t_w:10.1f}   (cold {1e3 * t_cold:.1f}, ratio {t_cold / t_w:.1f})"
-    )
+    name = "stance free T, rho_u=1e4, warm-started"
+    print(f"{name:48s} {1e3 * t_w:10.1f}   (cold {1e3 * t_cold:.1f}, ratio {t_cold / t_w:.1f})")
     # Flight: the paper's 6-ODE BVP against the closed form.
     lo = tl.LiftoffState(gamma=-0.089, dgamma=-0.364, dx=0.4, dy=2.43)
     plan = tl.plan_flight(lo, 0.089, params)
@@ -84,21 +82,17 @@ def main(argv=None) -> None:
         lambda: tl.solve_flight_bvp(start, end, plan.duration, tol=TOL), args.repeats
     )
     t_fc = median_time(lambda: tl.plan_flight(lo, 0.089, params), args.repeats)
-    print(
-        f"{'flight: solve_bvp / closed-form plan_flight':48s} {1e3 * t_fb:10.2f}   {1e3 * t_fc:10.3f} {t_fb / t_fc:7.1f}"
-    )
+    name = "flight: solve_bvp / closed-form plan_flight"
+    print(f"{name:48s} {1e3 * t_fb:10.2f}   {1e3 * t_fc:10.3f} {t_fb / t_fc:7.1f}")
     # Vectorised closed form.
     rng = np.random.default_rng(0)
     start = rng.normal(size=(3, CLOSED_FORM_SETS))
     end = rng.normal(size=(3, CLOSED_FORM_SETS))
     T = rng.uniform(0.1, 0.5, CLOSED_FORM_SETS)
     t_v = median_time(lambda: tl.quintic_coefficients(start, end, T), args.repeats)
-    print(
-        f"closed-form quintic coefficients: {CLOSED_FORM_SETS / t_v:.3g} sets/s ({CLOSED_FORM_SETS:g} per call)"
-    )
-    print(
-        "* the attitude-augmented problem runs on solve_bvp under either method (see docs/solver.md)"
-    )
+    rate = CLOSED_FORM_SETS / t_v
+    print(f"closed-form quintic coefficients: {rate:.3g} sets/s ({CLOSED_FORM_SETS:g} per call)")
+    print("* the attitude-augmented problem runs on solve_bvp under either method (docs/solver.md)")
 
 
 if __name__ == "__main__":

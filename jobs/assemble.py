@@ -13,16 +13,19 @@ from dataclasses import replace
 
 import numpy as np
 
-from trajlib import SampledBackend, SolveStatus, Trajectory, default_rho_t
-from trajlib.library import (
+from trajlib import (
     ERROR_CHANNELS,
     RECORD_FIELDS,
     Axis,
     HeldOut,
+    SampledBackend,
+    SolveStatus,
     StanceLibrary,
+    StanceLookup,
+    Trajectory,
+    default_rho_t,
     empty_records,
 )
-from trajlib.lookup import StanceLookup
 
 from .grid import GridSpec
 from .shards import GRID, ShardTask, heldout_points

@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from trajlib.library import LibraryError, read_library, validate_library, write_library
+from trajlib import LibraryError, read_library, validate_library, write_library
 
 from .assemble import build_library_object
 from .execute import MissingExtraError, run_shards

@@ -39,6 +39,7 @@ import numpy as np
 
 from trajlib import (
     CONVENTIONS,
+    DEFAULT_TIME_SAMPLES,
     AttitudeTarget,
     ConventionError,
     GaitTarget,
@@ -51,7 +52,6 @@ from trajlib import (
     TrajlibError,
     stance_boundary,
 )
-from trajlib.library import DEFAULT_TIME_SAMPLES
 
 __all__ = [
     "GridSpecError",

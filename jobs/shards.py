@@ -111,7 +111,7 @@ def heldout_points(spec: GridSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Midpoints first (snake order over the cells), then the random points sorted by the
     snake rank of their cell. The random points come from ``numpy.random.default_rng(seed)``.
     """
-    from trajlib.library import HELDOUT_MIDPOINT, HELDOUT_RANDOM
+    from trajlib import HELDOUT_MIDPOINT, HELDOUT_RANDOM
 
     axes = [np.asarray(a.values) for a in spec.axes]
     cshape = tuple(a.size - 1 for a in axes)

@@ -24,13 +24,23 @@ from pathlib import Path
 
 import numpy as np
 
-from trajlib.boundary import nominal_touchdown
-from trajlib.controllers import BVPController, BVPControllerConfig, PDController, PDGains
-from trajlib.errors import TrajlibError
-from trajlib.metrics import leg_angle_jerk, return_map_analysis, summarize
-from trajlib.noise import NoiseModel
-from trajlib.params import GaitTarget, HopperParams
-from trajlib.simulate import SimConfig, SimRecord, simulate
+from trajlib import (
+    BVPController,
+    BVPControllerConfig,
+    GaitTarget,
+    HopperParams,
+    NoiseModel,
+    PDController,
+    PDGains,
+    SimConfig,
+    SimRecord,
+    TrajlibError,
+    leg_angle_jerk,
+    nominal_touchdown,
+    return_map_analysis,
+    simulate,
+    summarize,
+)
 
 FIGURES = {"pd": (3, 4, 5), "bvp": (6, 7, 8)}
 FIGURE_HOP = 0.5  # figures show the hop at this fraction of the run

@@ -12,9 +12,19 @@ import time
 
 import numpy as np
 
-from trajlib import SampledBackend, SolveStatus, Trajectory, phase_inputs, solve_stance
-from trajlib.feasibility import feasibility
-from trajlib.library import BRANCH_CODES, FLAT_ORDERS, MARGIN_NAMES, MESSAGE_BYTES, RECORD_FIELDS
+from trajlib import (
+    BRANCH_CODES,
+    FLAT_ORDERS,
+    MARGIN_NAMES,
+    MESSAGE_BYTES,
+    RECORD_FIELDS,
+    SampledBackend,
+    SolveStatus,
+    Trajectory,
+    feasibility,
+    phase_inputs,
+    solve_stance,
+)
 
 from .grid import GridSpec
 from .shards import ShardTask

@@ -90,3 +90,15 @@ def test_vectorised_closed_form_matches_scalar():
         d1 = tl.quintic_eval(c, 1.0, 2) / T[i] ** np.arange(3)
         np.testing.assert_allclose(d0, start[:, i], atol=1e-10)
         np.testing.assert_allclose(d1, end[:, i], atol=1e-10)
+
+
+def test_flight_planned_from_apex_lands_at_the_same_time(params):
+    lo = tl.LiftoffState(gamma=-0.09, dgamma=0.0, dx=0.4, dy=2.43)
+    whole = tl.plan_flight(lo, 0.1, params)
+    t_apex = lo.dy / params.g
+    y_apex = params.l0 * np.cos(lo.gamma) + lo.dy**2 / (2 * params.g)
+    apex = tl.LiftoffState(gamma=-0.05, dgamma=0.0, dx=0.4, dy=0.0, y=y_apex)
+    rest = tl.plan_flight(apex, 0.1, params)
+    assert rest.duration == pytest.approx(whole.duration - t_apex, abs=1e-12)
+    assert rest.touchdown.dy == pytest.approx(whole.touchdown.dy, abs=1e-12)
+    assert rest.dgamma_td == pytest.approx(whole.dgamma_td, abs=1e-12)

@@ -473,6 +473,7 @@ def _nominal(params: HopperParams, gait: GaitTarget) -> tuple[StanceBoundary, fl
     return b, passive_stance_time(b, params)
 
 
+@lru_cache(maxsize=64)
 def default_rho_t(
     params: HopperParams, cost: StanceCost | None = None, gait: GaitTarget | None = None
 ) -> float:
@@ -691,6 +692,11 @@ def _solve_with_homotopy(problem, options, warm_start, deadline):
         (guess, T0), min_degree = _exact_seed(problem), 0
     raw = _solve_once(problem, options, guess, T0, deadline, min_degree)
     iters = raw.niter
+    if raw.status != 0 and warm_start is not None:
+        # A poor neighbour: start again from the exact optimum before walking a path.
+        guess, T0 = _exact_seed(problem)
+        raw = _solve_once(problem, options, guess, T0, deadline)
+        iters += raw.niter
     if raw.status == 0 or (problem.cost.rho_u == 0 and problem.attitude is None):
         return raw, iters
     fixed_rho_t = problem.rho_t if problem.free_time else problem.cost.rho_t

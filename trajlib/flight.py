@@ -44,6 +44,9 @@ class LiftoffState:
         CoM velocity, m/s (dy > 0 rising).
     ddgamma : float
         Leg angular acceleration at the start of the flight plan, rad/s² (0 keeps τ = 0).
+    y : float or None
+        CoM height above the ground at the start of the plan, m. ``None`` means the
+        liftoff height l0·cos γ; give it to plan from a later instant (e.g. the apex).
     """
 
     gamma: float
@@ -51,10 +54,13 @@ class LiftoffState:
     dx: float
     dy: float
     ddgamma: float = 0.0
+    y: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("gamma", "dgamma", "dx", "dy", "ddgamma"):
             object.__setattr__(self, name, check_finite(f"liftoff.{name}", getattr(self, name)))
+        if self.y is not None:
+            object.__setattr__(self, "y", check_finite("liftoff.y", self.y))
 
 
 @dataclass(frozen=True)
@@ -98,7 +104,7 @@ def plan_flight(
     gamma_d = check_finite("gamma_d", gamma_d)
     if abs(gamma_d) >= np.pi / 2:
         raise ParameterError("gamma_d", gamma_d, "must lie in (−π/2, π/2) rad")
-    y_lo = params.l0 * np.cos(liftoff.gamma)
+    y_lo = params.l0 * np.cos(liftoff.gamma) if liftoff.y is None else liftoff.y
     y_td = params.l0 * np.cos(gamma_d)
     T = float(flight_time(y_lo, liftoff.dy, y_td, params))
     dy_td = liftoff.dy - params.g * T
