@@ -56,6 +56,7 @@ import numpy as np
 
 from .errors import TrajlibError
 from .params import HopperParams
+from .trajectory import CHANNEL_UNITS
 
 __all__ = [
     "SCHEMA_NAME",
@@ -145,21 +146,21 @@ NONDETERMINISTIC = ("records/solve_time", "heldout/solve_time")
 
 # Held-out error channels: max over normalised time of |interpolated − direct| in physical
 # units, and |ΔT| for the duration.
-ERROR_UNITS = {
-    "l": "m",
-    "dl": "m/s",
-    "ddl": "m/s^2",
-    "dddl": "m/s^3",
-    "gamma": "rad",
-    "dgamma": "rad/s",
-    "ddgamma": "rad/s^2",
-    "dddgamma": "rad/s^3",
-    "psi": "rad",
-    "dpsi": "rad/s",
-    "F": "N",
-    "tau": "N*m",
-    "T": "s",
-}
+_ERROR_TRAJECTORY_CHANNELS = (
+    "l",
+    "dl",
+    "ddl",
+    "dddl",
+    "gamma",
+    "dgamma",
+    "ddgamma",
+    "dddgamma",
+    "psi",
+    "dpsi",
+    "F",
+    "tau",
+)
+ERROR_UNITS = {c: CHANNEL_UNITS[c] for c in _ERROR_TRAJECTORY_CHANNELS} | {"T": "s"}
 ERROR_CHANNELS = tuple(ERROR_UNITS)
 
 
