@@ -14,9 +14,9 @@ feedback only needs a low bandwidth, and noise is kept out of the torque rate), 
 I_γ = m l_plan² in stance, J_leg in flight. ``feedback=False`` gives the paper's open loop.
 
 **Attitude.** The plain stance problem does not regulate ψ: the flight swing turns the
-body by −(J_leg/I_b)·Δγ every hop. The augmented core problem (``AttitudeTarget``) does
-not converge at the needed targets (see docs/simulator.md), so ψ is regulated through the
-liftoff angle: the stance plan ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations
+body by −(J_leg/I_b)·Δγ every hop. Cancelling that with the augmented core problem
+(``AttitudeTarget``) needs more hip torque than τ_max and collapses the free stance time
+(see docs/simulator.md), so ψ is regulated through the liftoff angle: the stance plan ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations
 on the closed-form ρ_u = 0 plan, clipped to ±``max_liftoff_shift``) so that the predicted
 body angle at the next touchdown moves a fraction ``attitude_gain`` of the way to ψ_d.
 
