@@ -92,6 +92,8 @@ def test_warm_start_converges_faster(params, nominal):
     fresh = tl.solve_stance(near)
     assert warm.success and fresh.success
     assert warm.iterations < fresh.iterations
+    assert (warm.seed, fresh.seed) == ("warm", "exact")
+    assert warm.method == fresh.method == "collocation"
     assert warm.duration == pytest.approx(fresh.duration, rel=1e-7)
 
 
@@ -136,6 +138,7 @@ def test_outside_window_branch_is_flagged(params, nominal):
         ),
         (lambda: tl.SolverOptions(method="shooting"), "options.method"),
         (lambda: tl.SolverOptions(tol=float("inf")), "options.tol"),
+        (lambda: tl.SolverOptions(max_nodes="abc"), "options.max_nodes"),
     ],
 )
 def test_bad_input_names_the_field(build, field):

@@ -57,6 +57,10 @@ __all__ = [
 ]
 
 SOLVER_METHODS = ("collocation", "solve_bvp")
+MIN_NODES = 10  # smallest admissible solve_bvp node limit
+_PASSIVE_HORIZON = 5  # half-periods searched for the passive leg to re-extend
+_EVENT_ARM_TIME = 1e-6  # s: the leg starts at l0, so the re-extension event arms after this
+_FD_STEP = 1e-6  # relative step of the central difference −dJ*/dT
 # Admissible free stance time, as multiples of the spring half-period π√(m/k): wide enough
 # for every nominal-like hop, narrow enough to exclude the extra-bounce minimum near 3×.
 T_WINDOW = (0.3, 2.5)
@@ -105,8 +109,10 @@ class SolverOptions:
         if tol >= 1:
             raise ParameterError("options.tol", self.tol, "must be < 1")
         object.__setattr__(self, "tol", tol)
-        if int(self.max_nodes) < 10:
-            raise ParameterError("options.max_nodes", self.max_nodes, "must be >= 10")
+        if not isinstance(self.max_nodes, int | np.integer) or self.max_nodes < MIN_NODES:
+            raise ParameterError(
+                "options.max_nodes", self.max_nodes, f"must be an int >= {MIN_NODES}"
+            )
         object.__setattr__(
             self, "time_limit", check_positive("options.time_limit", self.time_limit)
         )
@@ -221,6 +227,12 @@ class StanceSolution:
         Wall-clock time, s.
     trajectory : Trajectory or None
         ``None`` unless converged.
+    seed : str
+        Initial guess of the final attempt: ``"warm"`` (the warm start's nodes),
+        ``"exact"`` (the ρ_u = 0 optimum) or ``"homotopy"`` (a continuation path).
+    method : str
+        ``"collocation"`` or ``"solve_bvp"``: which method produced the result (after any
+        fallback).
     """
 
     status: SolveStatus
@@ -234,6 +246,8 @@ class StanceSolution:
     n_nodes: int = 0
     solve_time: float = 0.0
     trajectory: Trajectory | None = None
+    seed: str = ""
+    method: str = ""
     mesh: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
@@ -450,13 +464,13 @@ def passive_stance_time(boundary: StanceBoundary, params: HopperParams) -> float
     T_half = params.stance_half_period
 
     def leg_back(t, x):
-        return x[0] - params.l0 if t > 1e-6 else -1.0
+        return x[0] - params.l0 if t > _EVENT_ARM_TIME else -1.0
 
     leg_back.terminal, leg_back.direction = True, 1
 
     sol = solve_ivp(
         lambda t, x: stance_rhs(x, np.zeros(2), params),
-        (0.0, 5 * T_half),
+        (0.0, _PASSIVE_HORIZON * T_half),
         y0,
         events=leg_back,
         rtol=1e-9,
@@ -479,14 +493,15 @@ def default_rho_t(
 ) -> float:
     """Default time cost ρ_t = −dJ*/dT of the nominal min-jerk stance at T_nom, m²/s⁶.
 
-    T_nom is the passive-spring stance time of the nominal hop (0.260 s at the defaults),
-    so a pure min-jerk free-time solve of the nominal hop lands on T* = T_nom. About 4e5
-    at the defaults.
+    T_nom is the passive-spring stance time of the nominal hop (0.2638 s at the defaults),
+    so a pure min-jerk free-time solve of the nominal hop lands on T* = T_nom: 3.40e5 at
+    the defaults. It depends on the parameters and the default gait only, so that every
+    problem of a library shares one cost.
     """
     cost = cost or StanceCost()
     b, T_nom = _nominal(params, gait or GaitTarget())
     W = cost.jerk_weights(params)
-    h = 1e-6 * T_nom
+    h = _FD_STEP * T_nom
     return float(-(min_jerk_cost(b, T_nom + h, W) - min_jerk_cost(b, T_nom - h, W)) / (2 * h))
 
 
@@ -690,15 +705,17 @@ def _solve_with_homotopy(problem, options, warm_start, deadline):
         min_degree = guess.N if isinstance(guess, ChebyshevInterpolant) else 0
     else:
         (guess, T0), min_degree = _exact_seed(problem), 0
+    seed = "warm" if warm_start is not None and warm_start.mesh is not None else "exact"
     raw = _solve_once(problem, options, guess, T0, deadline, min_degree)
     iters = raw.niter
-    if raw.status != 0 and warm_start is not None:
+    if raw.status != 0 and seed == "warm":
         # A poor neighbour: start again from the exact optimum before walking a path.
         guess, T0 = _exact_seed(problem)
         raw = _solve_once(problem, options, guess, T0, deadline)
         iters += raw.niter
+        seed = "exact"
     if raw.status == 0 or (problem.cost.rho_u == 0 and problem.attitude is None):
-        return raw, iters
+        return raw, iters, seed
     fixed_rho_t = problem.rho_t if problem.free_time else problem.cost.rho_t
     base = replace(problem, attitude=None, cost=replace(problem.cost, rho_t=fixed_rho_t))
     guess, T0 = _exact_seed(base)
@@ -708,10 +725,10 @@ def _solve_with_homotopy(problem, options, warm_start, deadline):
         raw = _solve_once(sub, options, guess, T0, deadline)
         iters += raw.niter
         if raw.status != 0:
-            return raw, iters
+            return raw, iters, "homotopy"
         guess, T0 = raw.sol, raw.T
     if problem.attitude is None:
-        return raw, iters
+        return raw, iters, "homotopy"
     guess, free_end = _with_attitude_states(raw, problem)
     goal = np.array([problem.attitude.psi_T, problem.attitude.dpsi_T])
     for lam in _ATTITUDE_STEPS:
@@ -720,9 +737,9 @@ def _solve_with_homotopy(problem, options, warm_start, deadline):
         raw = _solve_once(sub, options, guess, T0, deadline)
         iters += raw.niter
         if raw.status != 0:
-            return raw, iters
+            return raw, iters, "homotopy"
         guess, T0 = raw.sol, raw.T
-    return raw, iters
+    return raw, iters, "homotopy"
 
 
 def solve_stance(
@@ -758,12 +775,14 @@ def solve_stance(
     p = problem.params
     window = (T_WINDOW[0] * p.stance_half_period, T_WINDOW[1] * p.stance_half_period)
     try:
-        raw, iters = _solve_with_homotopy(problem, options, warm_start, deadline)
-        if raw.status != 0 and options.method == "collocation" and problem.attitude is None:
+        raw, iters, seed = _solve_with_homotopy(problem, options, warm_start, deadline)
+        method = options.method if problem.attitude is None else "solve_bvp"
+        if raw.status != 0 and method == "collocation":
             first = raw.message
             fallback = replace(options, method="solve_bvp")
-            raw, more = _solve_with_homotopy(problem, fallback, None, deadline)
+            raw, more, seed = _solve_with_homotopy(problem, fallback, None, deadline)
             iters += more
+            method = "solve_bvp"
             raw.message = f"{first}; fell back to {raw.message}"
     except SolveTimeout as exc:
         return StanceSolution(SolveStatus.TIMEOUT, str(exc), solve_time=time.perf_counter() - t0)
@@ -785,6 +804,8 @@ def solve_stance(
         if not problem.free_time
         else ("primary" if window[0] <= T <= window[1] else "outside-window"),
         n_nodes=int(raw.nodes.size),
+        seed=seed,
+        method=method,
     )
     if out.status == SolveStatus.CONVERGED and not (
         np.all(np.isfinite(raw.Z)) and np.isfinite(T) and T > 0
