@@ -22,6 +22,8 @@ import trajlib as tl
 
 DEFAULT_RHO_U = 1e4  # 1/s², the library's default effort weight
 PLOT_SAMPLES = 301
+EXIT_SOLVE = 2  # a stance solve failed or an input was rejected
+EXIT_IO = 4  # the output directory cannot be written
 
 
 def _plans(params: tl.HopperParams, rho_u: float):
@@ -57,7 +59,7 @@ def _summary(sol: tl.StanceSolution) -> dict:
     }
 
 
-def _plot(path: Path, solutions: dict, flight: tl.FlightPlan) -> None:
+def _plot(path: Path, solutions: dict, flight: tl.FlightPlan) -> bool:
     try:
         import matplotlib
 
@@ -65,7 +67,7 @@ def _plot(path: Path, solutions: dict, flight: tl.FlightPlan) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         print("matplotlib is not installed: pip install 'hopper-trajlib[plot]' for plots")
-        return
+        return False
     panels = [
         ("l", "leg length l [m]"),
         ("gamma", "leg angle γ [rad]"),
@@ -96,6 +98,7 @@ def _plot(path: Path, solutions: dict, flight: tl.FlightPlan) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return True
 
 
 def _fmt(value) -> str:
@@ -113,13 +116,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
     try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"error: cannot create the output directory {args.out}: {exc}", file=sys.stderr)
+        return EXIT_IO
+    try:
         params = tl.HopperParams()
         solutions = {}
         for name, problem in _plans(params, args.rho_u).items():
             sol = tl.solve_stance(problem)
             if not sol.success:
                 print(f"{name}: FAILED ({sol.status.name}: {sol.message})", file=sys.stderr)
-                return 2
+                return EXIT_SOLVE
             solutions[name] = sol
         last = solutions[list(solutions)[-1]]
         end = last.trajectory.evaluate([last.duration], ("gamma", "dgamma", "ddgamma", "l", "dl"))
@@ -133,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         flight = tl.plan_flight(lo, gamma_d, params)
     except tl.TrajlibError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_SOLVE
     report = {name: _summary(sol) for name, sol in solutions.items()}
     report["flight"] = {
         "duration_s": flight.duration,
@@ -145,11 +153,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{name}")
         for key, value in row.items():
             print(f"  {key:24s} {_fmt(value)}")
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "nominal_hop.json").write_text(json.dumps(report, indent=2))
-    if not args.no_plot:
-        _plot(args.out / "nominal_hop.png", solutions, flight)
-        print(f"\nwrote {args.out / 'nominal_hop.png'} and nominal_hop.json")
+    wrote = [args.out / "nominal_hop.json"]
+    if not args.no_plot and _plot(args.out / "nominal_hop.png", solutions, flight):
+        wrote.append(args.out / "nominal_hop.png")
+    print("\nwrote " + ", ".join(str(w) for w in wrote))
     return 0
 
 
