@@ -15,6 +15,7 @@ from trajlib.controllers import PDController
 from trajlib.controllers.base import Controller
 from trajlib.noise import NoiseModel
 from trajlib.phases import (
+    PHASE_CODES,
     flight_derivative,
     mechanical_energy,
     stance_derivative,
@@ -185,3 +186,35 @@ def test_rk4_step_is_exact_for_free_flight(params):
     x0 = [0.0, 1.0, 0.3, 2.0, 0.1, 0.5, 0.0, 0.0]
     x = rk4_step(flight_derivative, x0, (0.0, 0.0), 0.05, params)
     assert x[1] == pytest.approx(1.0 + 2.0 * 0.05 - 0.5 * params.g * 0.05**2, abs=1e-15)
+
+
+COARSE_DT = 2e-2  # s: apex and touchdown fall in the same step
+
+
+def test_contact_event_after_a_marker_in_the_same_step(params):
+    # Rising 0.5 mm above the touchdown height at 0.05 m/s: the apex (5.1 ms) and the
+    # touchdown (16.4 ms) are both inside the first 20 ms step. Free flight is a
+    # quadratic, so RK4 is exact and both event times are known in closed form.
+    gam, v0, rise = 0.1, 0.05, 5e-4
+    y0 = params.l0 * math.cos(gam) + rise
+    initial = tl.InitialState("ascent", (0.0, y0, 0.4, v0, gam, 0.0, 0.0, 0.0))
+    rec = simulate(Passive(), params, SimConfig(dt=COARSE_DT, hops=1, t_max=COARSE_DT),
+                   initial=initial)
+    assert [e["kind"] for e in rec.events[:3]] == ["start", "apex", "touchdown"]
+    apex, td = rec.events[1], rec.events[2]
+    assert apex["t"] == pytest.approx(v0 / params.g, abs=1e-12)
+    assert td["t"] == pytest.approx((v0 + math.sqrt(v0**2 + 2 * params.g * rise)) / params.g,
+                                    abs=1e-12)
+    assert td["t"] < COARSE_DT and abs(td["state"][1] - params.l0 * math.cos(gam)) < 1e-12
+    # the row before the reset is in the marker's phase, the next in stance
+    assert rec.phase[td["row"] - 1] == PHASE_CODES["descent"]
+    assert rec.phase[td["row"]] == PHASE_CODES["loading"]
+
+
+def test_failure_checked_in_a_step_with_a_marker(params):
+    # The leg swings through γ_max = 1 rad in the first step, which also holds the apex.
+    initial = tl.InitialState("ascent", (0.0, 1.0, 0.0, 0.05, 0.99, 1.0, 0.0, 0.0))
+    rec = simulate(Passive(), params, SimConfig(dt=COARSE_DT, hops=1), initial=initial)
+    assert rec.events_of("apex")
+    assert rec.failure["reason"] == "leg_angle"
+    assert rec.failure["t"] == pytest.approx(COARSE_DT)

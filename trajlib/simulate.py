@@ -5,7 +5,9 @@ actuator noise) → one fixed-step RK4 step of the phase's dynamics → failure 
 guards. A guard whose signed value rises through 0 inside the step is located by Brent's
 method on the event function along the RK4 step of partial length; a contact change then
 ends the step at the event, applies the reset and restarts the grid from the event time.
-Marker guards (apex, normal force armed) only relabel the phase.
+Marker guards (apex, normal force armed) only relabel the phase: the step is not split,
+and the new phase's guards are checked on the rest of the same step, from the marker's
+event state, so a contact change in the same step is still found.
 
 The model, guards and resets are in :mod:`trajlib.phases`; the noise in
 :mod:`trajlib.noise`; the controllers in :mod:`trajlib.controllers`.
@@ -369,15 +371,36 @@ def _observe(phase, x, t, params, noise: NoiseSource) -> Observation:
     return Observation(t, phase.contact == "stance", *m)
 
 
-def _locate(phase, guard, x, u, h: float, params) -> tuple[float, list]:
-    """Fraction of the step at which ``guard`` fires, and the state there."""
+def _locate(phase, guard, x, u, a: float, h: float, params) -> tuple[float, list]:
+    """Time into the step (in (a, h]) at which ``guard`` fires, and the state there.
+
+    The state at time s into the step is the RK4 step of length s from the step's start
+    ``x``; ``guard`` has not fired at ``a`` (0, or an earlier marker event in the step).
+    """
     f = phase.derivative
 
     def g(s):
         return guard.value(rk4_step(f, x, u, s, params), u, params)
 
-    s = brentq(g, 0.0, h, xtol=EVENT_XTOL) if g(h) != 0 else h
+    s = brentq(g, a, h, xtol=EVENT_XTOL) if g(h) != 0 else h
     return s, rk4_step(f, x, u, s, params)
+
+
+def _first_event(phase, x, x_a, x_new, u, a: float, h: float, params):
+    """The earliest enabled guard of ``phase`` that fires in (a, h] of the step from ``x``.
+
+    ``x_a`` is the state at time ``a`` into the step, ``x_new`` at ``h``. Returns
+    ``(s, x_s, guard)`` or None.
+    """
+    hit = None
+    for guard in phase.guards:
+        if guard.value(x_a, u, params) < 0 <= guard.value(x_new, u, params):
+            s, x_e = _locate(phase, guard, x, u, a, h, params)
+            if guard.enabled is not None and not guard.enabled(x_e, u, params):
+                continue
+            if hit is None or s < hit[0]:
+                hit = (s, x_e, guard)
+    return hit
 
 
 def simulate(
@@ -445,27 +468,29 @@ def simulate(
             cmd = (cmd[0] + e[0], cmd[1] + e[1])
         rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
         x_new = rk4_step(phase.derivative, x, cmd, dt, params)
-        hit = None
-        for guard in phase.guards:
-            if guard.value(x, cmd, params) < 0 <= guard.value(x_new, cmd, params):
-                s, x_e = _locate(phase, guard, x, cmd, dt, params)
-                if guard.enabled is not None and not guard.enabled(x_e, cmd, params):
-                    continue
-                if hit is None or s < hit[0]:
-                    hit = (s, x_e, guard)
+        # Markers relabel the phase without splitting the step: after one, the new
+        # phase's guards are checked on the rest of the same step, from the marker.
+        a, x_a, hit, done = 0.0, x, None, False
+        while True:
+            hit = _first_event(phase, x, x_a, x_new, cmd, a, dt, params)
+            if hit is None or hit[2].reset is not None:
+                break
+            s, x_e, guard = hit
+            events.append({"kind": guard.name, "t": t + s, "row": len(rows),
+                           "state": list(x_e) + pad})
+            phase = table[guard.target]
+            if guard.name == "apex" and liftoffs >= config.hops:
+                done = True
+                break
+            a, x_a = s, x_e
         u_check = cmd
-        if hit is None:
+        if hit is None or done:
             x, t = x_new, t + dt
+            if done:
+                break
         else:
             s, x_e, guard = hit
             ev = {"kind": guard.name, "t": t + s, "row": len(rows), "state": list(x_e) + pad}
-            if guard.reset is None:  # marker: same dynamics, keep the step
-                x, t = x_new, t + dt
-                phase = table[guard.target]
-                events.append(ev)
-                if guard.name == "apex" and liftoffs >= config.hops:
-                    break
-                continue
             t = t + s
             rows.append((t, phase.code, *x_e, *pad, cmd[0], cmd[1]))
             ev["row"] = len(rows)
