@@ -81,13 +81,24 @@ def plot_run(rec: SimRecord, name: str, out: Path) -> list[Path]:
     files = []
 
     fig, ax = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
-    series = (("l", "leg length l (m)"), ("gamma", "leg angle γ (rad)"),
-              ("psi", "body angle ψ (rad)"), ("y", "CoM height y (m)"))
+    series = (
+        ("l", "leg length l (m)"),
+        ("gamma", "leg angle γ (rad)"),
+        ("psi", "body angle ψ (rad)"),
+        ("y", "CoM height y (m)"),
+    )
     for a, (key, ylab) in zip(ax, series, strict=True):
         a.plot(rec.t[sel], ch[key][sel], lw=1)
         a.set_ylabel(ylab)
-        a.fill_between(rec.t[sel], 0, 1, where=ch["stance"][sel], color="0.9",
-                       transform=a.get_xaxis_transform(), label="stance")
+        a.fill_between(
+            rec.t[sel],
+            0,
+            1,
+            where=ch["stance"][sel],
+            color="0.9",
+            transform=a.get_xaxis_transform(),
+            label="stance",
+        )
         a.grid(alpha=0.3)
     gd = [e["gamma_d"] for e in rec.events if e["kind"] == "liftoff" and t0 <= e["t"] <= t1]
     for g in gd:
@@ -112,14 +123,19 @@ def plot_run(rec: SimRecord, name: str, out: Path) -> list[Path]:
     fig.savefig(files[-1], dpi=FIGURE_DPI)
     plt.close(fig)
 
-    seg = next(s for s in leg_angle_jerk(rec, ch) if s["contact"] == "stance"
-               and s["t"].size and a <= s["t"][0] <= b)
+    seg = next(
+        s
+        for s in leg_angle_jerk(rec, ch)
+        if s["contact"] == "stance" and s["t"].size and a <= s["t"][0] <= b
+    )
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.plot(seg["t"] - a, seg["jerk"], lw=0.8)
     ax.set_xlabel("time since touchdown (s)")
     ax.set_ylabel("leg-angle jerk γ⃛ (rad/s³)")
-    ax.set_title(f"Fig. {n_fig[2]}: leg-angle jerk over a stance, {label} "
-                 f"(peak {np.max(np.abs(seg['jerk'])):.3g})")
+    ax.set_title(
+        f"Fig. {n_fig[2]}: leg-angle jerk over a stance, {label} "
+        f"(peak {np.max(np.abs(seg['jerk'])):.3g})"
+    )
     ax.grid(alpha=0.3)
     fig.tight_layout()
     files.append(out / f"fig{n_fig[2]}_{name}_jerk.png")
@@ -132,14 +148,21 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hopper-sim", description=__doc__.split("\n")[0])
     p.add_argument("--controller", choices=("pd", "bvp", "both"), default="both")
     p.add_argument("--hops", type=int, default=50, help="hops per run (default 50)")
-    p.add_argument("--noise", type=float, default=1.0,
-                   help="noise level, multiple of trajlib.noise.NoiseModel() (default 1)")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=1.0,
+        help="noise level, multiple of trajlib.noise.NoiseModel() (default 1)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=1e-4, help="time step, s")
     p.add_argument("--convention", choices=("consistent", "paper"), default="consistent")
     p.add_argument("--no-feedback", action="store_true", help="BVP controller open loop")
-    p.add_argument("--return-map", action="store_true",
-                   help="also compute the apex return map (noise-free, ~1 min)")
+    p.add_argument(
+        "--return-map",
+        action="store_true",
+        help="also compute the apex return map (noise-free, ~1 min)",
+    )
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--save-records", action="store_true", help="write <controller>.npz")
     p.add_argument("--out", type=Path, default=Path("results/sim"))
@@ -157,14 +180,22 @@ def main(argv=None) -> int:
         print(f"hopper-sim: {exc}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    result = {"hops": args.hops, "noise_level": args.noise, "seed": args.seed,
-              "noise": noise.to_dict(), "params": params.to_dict(), "runs": {}}
+    result = {
+        "hops": args.hops,
+        "noise_level": args.noise,
+        "seed": args.seed,
+        "noise": noise.to_dict(),
+        "params": params.to_dict(),
+        "runs": {},
+    }
     status = 0
     for name, make in _controllers(args, params, gait).items():
         rec = simulate(make(), params, config, noise, args.seed)
         result["runs"][name] = summarize(rec, gait)
-        print(f"{name}: {rec.hops} hops in {rec.meta['wall_time']:.1f} s, "
-              f"failure={rec.failure}", file=sys.stderr)
+        print(
+            f"{name}: {rec.hops} hops in {rec.meta['wall_time']:.1f} s, failure={rec.failure}",
+            file=sys.stderr,
+        )
         if rec.failure is not None:
             status = 1
         if args.save_records:
@@ -183,10 +214,12 @@ def main(argv=None) -> int:
                 result["runs"][name]["return_map"] = {"error": str(exc)}
     runs = result["runs"]
     if "pd" in runs and "bvp" in runs:
-        result["jerk_ratio_stance_peak"] = (runs["pd"]["jerk"]["stance"]["peak"]
-                                            / runs["bvp"]["jerk"]["stance"]["peak"])
-        result["jerk_ratio_flight_peak"] = (runs["pd"]["jerk"]["flight"]["peak"]
-                                            / runs["bvp"]["jerk"]["flight"]["peak"])
+        result["jerk_ratio_stance_peak"] = (
+            runs["pd"]["jerk"]["stance"]["peak"] / runs["bvp"]["jerk"]["stance"]["peak"]
+        )
+        result["jerk_ratio_flight_peak"] = (
+            runs["pd"]["jerk"]["flight"]["peak"] / runs["bvp"]["jerk"]["flight"]["peak"]
+        )
     path = args.out / "metrics.json"
     path.write_text(json.dumps(result, indent=1, default=float))
     print(f"wrote {path}", file=sys.stderr)

@@ -20,5 +20,6 @@ NOISE_SEED = 7
 def run(controller: str, hops: int = LONG_HOPS, noise_level: float = 0.0, seed: int = 0):
     """A cached run of the named controller at the defaults."""
     make = {"pd": PDController, "bvp": BVPController}[controller]
-    return simulate(make(), config=SimConfig(hops=hops),
-                    noise=NoiseModel().scaled(noise_level), seed=seed)
+    return simulate(
+        make(), config=SimConfig(hops=hops), noise=NoiseModel().scaled(noise_level), seed=seed
+    )

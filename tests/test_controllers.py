@@ -99,8 +99,7 @@ def test_plan_plant_mismatch_is_handled(key, plant, model):
 
 def test_flight_hold_after_plan_end():
     c = BVPController()
-    obs = tl.controllers.Observation(0.0, False, 0.0, 0.8, 0.4, 0.0, 0.5, 0.0, 0.0, 0.0,
-                                     0.0, 0.0)
+    obs = tl.controllers.Observation(0.0, False, 0.0, 0.8, 0.4, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
     c.start(obs, 1e-4)
     T = c.plan.T
     late = obs._replace(t=T + 1.0, gamma=c.gamma_d + 0.01)
@@ -113,8 +112,9 @@ def test_flight_hold_after_plan_end():
 def test_stance_plan_runs_out_goes_passive():
     c = BVPController()
     td = tl.nominal_touchdown(tl.HopperParams())
-    obs = tl.controllers.Observation(0.0, True, 0.0, 0.498, td.dx, td.dy, 0.5, td.gamma,
-                                     -2.46, -0.364, 0.0, 0.0)
+    obs = tl.controllers.Observation(
+        0.0, True, 0.0, 0.498, td.dx, td.dy, 0.5, td.gamma, -2.46, -0.364, 0.0, 0.0
+    )
     c.start(obs, 1e-4)
     assert c.command(obs._replace(t=c.plan.T + 0.01)) == (0.0, 0.0)
 

@@ -32,11 +32,9 @@ def _synthetic(gamma_fn, n_flight=60, n_stance=60, params=None):
     state[n_flight:, 0] = 0.5
     state[n_flight:, 1] = gamma_fn(t2) + 50.0 * (t2 - t2[0]) ** 2  # γ̈ jumps by 100
     phase = np.r_[np.ones(n_flight), 2 * np.ones(n_stance)].astype(np.int8)
-    meta = {"params": params.to_dict(), "config": {"dt": DT}, "controller": {},
-            "wall_time": 0.0}
+    meta = {"params": params.to_dict(), "config": {"dt": DT}, "controller": {}, "wall_time": 0.0}
     events = [{"kind": "touchdown", "t": t2[0], "row": n_flight, "state": [0.0] * 8}]
-    return SimRecord(np.r_[t1, t2], phase, state, np.zeros((state.shape[0], 2)), events,
-                     None, meta)
+    return SimRecord(np.r_[t1, t2], phase, state, np.zeros((state.shape[0], 2)), events, None, meta)
 
 
 def test_jerk_stencil_exact_on_a_cubic_and_never_straddles():

@@ -58,8 +58,9 @@ def _stance_x0(params):
 
 def test_derivatives_agree_with_core_dynamics(params):
     rng = np.random.default_rng(0)
-    xs = np.vstack([rng.uniform(0.3, 0.5, 5), rng.uniform(-0.3, 0.3, (3, 5)),
-                    rng.normal(size=(3, 5))])
+    xs = np.vstack(
+        [rng.uniform(0.3, 0.5, 5), rng.uniform(-0.3, 0.3, (3, 5)), rng.normal(size=(3, 5))]
+    )
     u = rng.normal(size=(2, 5))
     ours = np.array(np.broadcast_arrays(*stance_derivative(xs, u, params)))
     core = tl.stance_rhs(xs[:4], u, params)
@@ -84,21 +85,34 @@ def test_ground_force_agrees_with_flatness(params):
 
 def test_rk4_error_falls_16x_when_dt_halves(params):
     x0 = _stance_x0(params)
-    ref = solve_ivp(lambda t, x: np.array(stance_derivative(x, (0.0, 0.0), params)),
-                    (0, STANCE_SPAN), x0, method="DOP853", rtol=1e-12, atol=1e-14).y[:, -1]
+    ref = solve_ivp(
+        lambda t, x: np.array(stance_derivative(x, (0.0, 0.0), params)),
+        (0, STANCE_SPAN),
+        x0,
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-14,
+    ).y[:, -1]
     errs = []
     for dt in RK4_ORDER_STEPS:
         n = round(STANCE_SPAN / dt)
-        errs.append(np.max(np.abs(integrate_fixed(stance_derivative, x0, (0.0, 0.0), dt, n,
-                                                  params)[-1] - ref)))
+        errs.append(
+            np.max(
+                np.abs(integrate_fixed(stance_derivative, x0, (0.0, 0.0), dt, n, params)[-1] - ref)
+            )
+        )
     ratios = [errs[i] / errs[i + 1] for i in range(len(errs) - 1)]
     assert all(13 < r < 19 for r in ratios), (errs, ratios)
 
 
 def test_energy_conserved_through_passive_undamped_hop():
     params = tl.HopperParams(c=0.0)
-    rec = simulate(Passive(), params, SimConfig(hops=1),
-                   initial=apex_state(0.8, 0.4, tl.nominal_touchdown(params).gamma))
+    rec = simulate(
+        Passive(),
+        params,
+        SimConfig(hops=1),
+        initial=apex_state(0.8, 0.4, tl.nominal_touchdown(params).gamma),
+    )
     assert rec.failure is None and rec.hops == 1
     from trajlib.metrics import contact_segments
 
@@ -170,15 +184,19 @@ def test_same_seed_same_run_bit_for_bit():
     ],
 )
 def test_failures_have_named_reasons(reason, params, limits, initial):
-    rec = simulate(PDController(params), params, replace(SimConfig(hops=3), limits=limits),
-                   initial=initial)
+    rec = simulate(
+        PDController(params), params, replace(SimConfig(hops=3), limits=limits), initial=initial
+    )
     assert rec.failure is not None and rec.failure["reason"] == reason
 
 
 def test_no_touchdown_is_a_failure():
     # a stiff leg that never lands: start very high with a short flight limit
-    rec = simulate(Passive(), config=SimConfig(hops=1, limits=FailureLimits(max_flight_time=0.2)),
-                   initial=apex_state(2.0, 0.0))
+    rec = simulate(
+        Passive(),
+        config=SimConfig(hops=1, limits=FailureLimits(max_flight_time=0.2)),
+        initial=apex_state(2.0, 0.0),
+    )
     assert rec.failure["reason"] == "no_touchdown"
 
 
@@ -198,13 +216,15 @@ def test_contact_event_after_a_marker_in_the_same_step(params):
     gam, v0, rise = 0.1, 0.05, 5e-4
     y0 = params.l0 * math.cos(gam) + rise
     initial = tl.InitialState("ascent", (0.0, y0, 0.4, v0, gam, 0.0, 0.0, 0.0))
-    rec = simulate(Passive(), params, SimConfig(dt=COARSE_DT, hops=1, t_max=COARSE_DT),
-                   initial=initial)
+    rec = simulate(
+        Passive(), params, SimConfig(dt=COARSE_DT, hops=1, t_max=COARSE_DT), initial=initial
+    )
     assert [e["kind"] for e in rec.events[:3]] == ["start", "apex", "touchdown"]
     apex, td = rec.events[1], rec.events[2]
     assert apex["t"] == pytest.approx(v0 / params.g, abs=1e-12)
-    assert td["t"] == pytest.approx((v0 + math.sqrt(v0**2 + 2 * params.g * rise)) / params.g,
-                                    abs=1e-12)
+    assert td["t"] == pytest.approx(
+        (v0 + math.sqrt(v0**2 + 2 * params.g * rise)) / params.g, abs=1e-12
+    )
     assert td["t"] < COARSE_DT and abs(td["state"][1] - params.l0 * math.cos(gam)) < 1e-12
     # the row before the reset is in the marker's phase, the next in stance
     assert rec.phase[td["row"] - 1] == PHASE_CODES["descent"]

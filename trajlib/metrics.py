@@ -52,8 +52,10 @@ def contact_segments(rec: SimRecord) -> list[tuple[int, int, str]]:
     st = _stance_rows(rec)
     cut = np.flatnonzero(st[1:] != st[:-1]) + 1
     edges = np.concatenate([[0], cut, [st.size]])
-    return [(int(a), int(b), "stance" if st[a] else "flight")
-            for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    return [
+        (int(a), int(b), "stance" if st[a] else "flight")
+        for a, b in zip(edges[:-1], edges[1:], strict=True)
+    ]
 
 
 def leg_angle_jerk(rec: SimRecord, channels: dict | None = None) -> list[dict]:
@@ -91,9 +93,12 @@ def jerk_stats(rec: SimRecord, channels: dict | None = None) -> dict:
             out[contact] = {"peak": math.nan, "rms": math.nan, "phases": 0}
             continue
         a = np.concatenate(j)
-        out[contact] = {"peak": float(np.max(np.abs(a))), "rms": float(np.sqrt(np.mean(a**2))),
-                        "phases": len(j),
-                        "peak_per_phase_median": float(np.median([np.max(np.abs(x)) for x in j]))}
+        out[contact] = {
+            "peak": float(np.max(np.abs(a))),
+            "rms": float(np.sqrt(np.mean(a**2))),
+            "phases": len(j),
+            "peak_per_phase_median": float(np.median([np.max(np.abs(x)) for x in j])),
+        }
     return out
 
 
@@ -113,8 +118,10 @@ def phase_jumps(rec: SimRecord, channels: dict | None = None) -> dict:
         d = {}
         for name, key in (("ddgamma", "ddgamma"), ("F", "F"), ("tau", "tau")):
             jump = ch[key][rows] - ch[key][rows - 1]
-            d[name] = {"max_abs": float(np.max(np.abs(jump))) if jump.size else math.nan,
-                       "values": jump.tolist()}
+            d[name] = {
+                "max_abs": float(np.max(np.abs(jump))) if jump.size else math.nan,
+                "values": jump.tolist(),
+            }
         out[kind] = d
     return out
 
@@ -128,14 +135,17 @@ def effort_stats(rec: SimRecord, channels: dict | None = None) -> dict:
         d = {}
         for name in ("tau", "F", "F_act"):
             v = ch[name][mask]
-            d[name] = {"peak": float(np.max(np.abs(v))) if v.size else math.nan,
-                       "rms": float(np.sqrt(np.mean(v**2))) if v.size else math.nan}
+            d[name] = {
+                "peak": float(np.max(np.abs(v))) if v.size else math.nan,
+                "rms": float(np.sqrt(np.mean(v**2))) if v.size else math.nan,
+            }
         out[contact] = d
     return out
 
 
-def tracking(rec: SimRecord, gait: GaitTarget | None = None,
-             settle: int = DEFAULT_SETTLE_HOPS) -> dict:
+def tracking(
+    rec: SimRecord, gait: GaitTarget | None = None, settle: int = DEFAULT_SETTLE_HOPS
+) -> dict:
     """Tracking errors per hop, and their worst value after ``settle`` hops.
 
     Returns
@@ -161,26 +171,41 @@ def tracking(rec: SimRecord, gait: GaitTarget | None = None,
 
     def pack(v):
         tail = np.abs(v[settle:]) if len(v) > settle else np.array([])
-        return {"values": [float(x) for x in v],
-                "max_abs_settled": float(tail.max()) if tail.size else math.nan,
-                "max_abs": float(np.max(np.abs(v))) if len(v) else math.nan}
+        return {
+            "values": [float(x) for x in v],
+            "max_abs_settled": float(tail.max()) if tail.size else math.nan,
+            "max_abs": float(np.max(np.abs(v))) if len(v) else math.nan,
+        }
 
     psi_all = np.abs(rec.state[:, 6].copy())
     st = _stance_rows(rec)
     psi_all[st] = np.abs(rec.state[st, 4])
-    return {"touchdown_angle_error": pack(td_err), "apex_height_error": pack(h_err),
-            "apex_speed_error": pack(v_err), "psi_touchdown": pack(psi_td),
-            "psi_drift": pack(drift), "max_abs_psi": float(psi_all.max())}
+    return {
+        "touchdown_angle_error": pack(td_err),
+        "apex_height_error": pack(h_err),
+        "apex_speed_error": pack(v_err),
+        "psi_touchdown": pack(psi_td),
+        "psi_drift": pack(drift),
+        "max_abs_psi": float(psi_all.max()),
+    }
 
 
 def run_totals(rec: SimRecord) -> dict:
     """Hops completed, failure, and compute time per phase change (s)."""
-    out = {"hops": rec.hops, "duration_s": float(rec.t[-1]), "failure": rec.failure,
-           "wall_time_s": rec.meta["wall_time"], "controller": rec.meta["controller"]}
+    out = {
+        "hops": rec.hops,
+        "duration_s": float(rec.t[-1]),
+        "failure": rec.failure,
+        "wall_time_s": rec.meta["wall_time"],
+        "controller": rec.meta["controller"],
+    }
     for kind in ("touchdown", "liftoff"):
         v = [e["solve_time"] for e in rec.events_of(kind) if "solve_time" in e]
-        out[f"compute_{kind}"] = ({"count": len(v), "median_s": float(np.median(v)),
-                                   "max_s": float(np.max(v))} if v else {"count": 0})
+        out[f"compute_{kind}"] = (
+            {"count": len(v), "median_s": float(np.median(v)), "max_s": float(np.max(v))}
+            if v
+            else {"count": 0}
+        )
     for key in ("cut", "overrun", "late"):
         v = [e[key] for e in rec.events if key in e]
         out[f"n_{key}"] = sum(1 for x in v if x > MISMATCH_TOL)
@@ -189,13 +214,18 @@ def run_totals(rec: SimRecord) -> dict:
     return out
 
 
-def summarize(rec: SimRecord, gait: GaitTarget | None = None,
-              settle: int = DEFAULT_SETTLE_HOPS) -> dict:
+def summarize(
+    rec: SimRecord, gait: GaitTarget | None = None, settle: int = DEFAULT_SETTLE_HOPS
+) -> dict:
     """All metrics of one run as a JSON-ready dict."""
     ch = rec.channels()
-    return {"totals": run_totals(rec), "jerk": jerk_stats(rec, ch),
-            "jumps": phase_jumps(rec, ch), "effort": effort_stats(rec, ch),
-            "tracking": tracking(rec, gait, settle)}
+    return {
+        "totals": run_totals(rec),
+        "jerk": jerk_stats(rec, ch),
+        "jumps": phase_jumps(rec, ch),
+        "effort": effort_stats(rec, ch),
+        "tracking": tracking(rec, gait, settle),
+    }
 
 
 # --- apex return map --------------------------------------------------------------------
@@ -207,8 +237,9 @@ def apex_vector(event: dict) -> np.ndarray:
     return np.array([s[1], s[2], s[4], s[5], s[6], s[7]])
 
 
-def apex_map(make_controller: Callable, z, params: HopperParams | None = None,
-             dt: float | None = None) -> np.ndarray:
+def apex_map(
+    make_controller: Callable, z, params: HopperParams | None = None, dt: float | None = None
+) -> np.ndarray:
     """One hop of the closed loop from the apex state ``z`` to the next apex, no noise.
 
     Parameters
@@ -233,9 +264,14 @@ def apex_map(make_controller: Callable, z, params: HopperParams | None = None,
     return apex_vector(apex[-1])
 
 
-def return_map_analysis(make_controller: Callable, z0, params: HopperParams | None = None,
-                        iterations: int = 8, newton_steps: int = 1,
-                        steps=FD_STEPS) -> dict:
+def return_map_analysis(
+    make_controller: Callable,
+    z0,
+    params: HopperParams | None = None,
+    iterations: int = 8,
+    newton_steps: int = 1,
+    steps=FD_STEPS,
+) -> dict:
     """Fixed point of the apex return map and the eigenvalues of its Jacobian there.
 
     The fixed point is approached by ``iterations`` hops of the map from ``z0`` and then
@@ -257,8 +293,9 @@ def return_map_analysis(make_controller: Callable, z0, params: HopperParams | No
         for i, h in enumerate(steps):
             e = np.zeros(6)
             e[i] = h
-            J[:, i] = (apex_map(make_controller, z + e, params)
-                       - apex_map(make_controller, z - e, params)) / (2 * h)
+            J[:, i] = (
+                apex_map(make_controller, z + e, params) - apex_map(make_controller, z - e, params)
+            ) / (2 * h)
         return J
 
     J = jac(z)
@@ -271,6 +308,11 @@ def return_map_analysis(make_controller: Callable, z0, params: HopperParams | No
         J = jac(z)
     res = float(np.max(np.abs(apex_map(make_controller, z, params) - z)))
     lam = np.linalg.eigvals(J)
-    return {"components": list(APEX_COMPONENTS), "fixed_point": z.tolist(), "residual": res,
-            "jacobian": J.tolist(), "eigenvalues": [[float(v.real), float(v.imag)] for v in lam],
-            "spectral_radius": float(np.max(np.abs(lam)))}
+    return {
+        "components": list(APEX_COMPONENTS),
+        "fixed_point": z.tolist(),
+        "residual": res,
+        "jacobian": J.tolist(),
+        "eigenvalues": [[float(v.real), float(v.imag)] for v in lam],
+        "spectral_radius": float(np.max(np.abs(lam))),
+    }

@@ -78,15 +78,22 @@ class NoiseModel:
         for f in fields(self):
             allow_zero = f.name != "process_interval"
             object.__setattr__(
-                self, f.name,
+                self,
+                f.name,
                 check_positive(f"noise.{f.name}", getattr(self, f.name), allow_zero=allow_zero),
             )
 
     def scaled(self, level: float) -> NoiseModel:
         """Every σ times ``level`` (≥ 0); the interval is kept."""
         level = check_positive("noise level", level, allow_zero=True)
-        return replace(self, **{f.name: getattr(self, f.name) * level
-                                for f in fields(self) if f.name != "process_interval"})
+        return replace(
+            self,
+            **{
+                f.name: getattr(self, f.name) * level
+                for f in fields(self)
+                if f.name != "process_interval"
+            },
+        )
 
     @property
     def silent(self) -> bool:

@@ -119,8 +119,16 @@ def flight_derivative(x, u, params: HopperParams):
         Derivatives, broadcast like the inputs.
     """
     tau = u[1]
-    return (x[2], x[3], 0.0 * x[2], -params.g + 0.0 * x[3], x[5], tau / params.J_leg, x[7],
-            -tau / params.I_b)
+    return (
+        x[2],
+        x[3],
+        0.0 * x[2],
+        -params.g + 0.0 * x[3],
+        x[5],
+        tau / params.J_leg,
+        x[7],
+        -tau / params.I_b,
+    )
 
 
 def stance_derivative(x, u, params: HopperParams):
@@ -263,8 +271,18 @@ def measure_stance(x, params: HopperParams) -> list:
     """[x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇] from the stance state (scalar floats)."""
     l, gam, dl, dgam = x[0], x[1], x[2], x[3]
     s, c = math.sin(gam), math.cos(gam)
-    return [x[6] - l * s, l * c, -dl * s - l * dgam * c, dl * c - l * dgam * s,
-            l, gam, dl, dgam, x[4], x[5]]
+    return [
+        x[6] - l * s,
+        l * c,
+        -dl * s - l * dgam * c,
+        dl * c - l * dgam * s,
+        l,
+        gam,
+        dl,
+        dgam,
+        x[4],
+        x[5],
+    ]
 
 
 # --- resets ---------------------------------------------------------------------------
@@ -299,20 +317,34 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
     full_leg = Guard("liftoff", leg_extension, +1, "ascent", liftoff_reset)
     return {
         "ascent": Phase(
-            "ascent", "flight", flight_derivative,
-            (Guard("apex", vertical_speed, -1, "descent"), touchdown), measure_flight,
+            "ascent",
+            "flight",
+            flight_derivative,
+            (Guard("apex", vertical_speed, -1, "descent"), touchdown),
+            measure_flight,
         ),
         "descent": Phase("descent", "flight", flight_derivative, (touchdown,), measure_flight),
         "loading": Phase(
-            "loading", "stance", stance_derivative,
+            "loading",
+            "stance",
+            stance_derivative,
             (Guard("loaded", _normal_force, +1, "loaded", level=contact.normal_on * mg), full_leg),
             measure_stance,
         ),
         "loaded": Phase(
-            "loaded", "stance", stance_derivative,
+            "loaded",
+            "stance",
+            stance_derivative,
             (
-                Guard("liftoff", _normal_force, -1, "ascent", liftoff_reset,
-                      level=contact.normal_off * mg, enabled=_extending),
+                Guard(
+                    "liftoff",
+                    _normal_force,
+                    -1,
+                    "ascent",
+                    liftoff_reset,
+                    level=contact.normal_off * mg,
+                    enabled=_extending,
+                ),
                 full_leg,
             ),
             measure_stance,
@@ -331,5 +363,9 @@ def mechanical_energy(contact: str, x, params: HopperParams, include_leg: bool =
         e = 0.5 * p.m * (x[2] ** 2 + x[3] ** 2) + p.m * p.g * x[1] + 0.5 * p.I_b * x[7] ** 2
         return e + (0.5 * p.J_leg * x[5] ** 2 if include_leg else 0.0)
     l, gam, dl, dgam = x[0], x[1], x[2], x[3]
-    return (0.5 * p.m * (dl**2 + l**2 * dgam**2) + p.m * p.g * l * np.cos(gam)
-            + 0.5 * p.k * (p.l0 - l) ** 2 + 0.5 * p.I_b * x[5] ** 2)
+    return (
+        0.5 * p.m * (dl**2 + l**2 * dgam**2)
+        + p.m * p.g * l * np.cos(gam)
+        + 0.5 * p.k * (p.l0 - l) ** 2
+        + 0.5 * p.I_b * x[5] ** 2
+    )

@@ -140,16 +140,24 @@ class InitialState:
 
     def __post_init__(self) -> None:
         if self.phase not in PHASE_CODES:
-            raise ParameterError("initial.phase", self.phase,
-                                 f"must be one of {tuple(PHASE_CODES)}")
+            raise ParameterError(
+                "initial.phase", self.phase, f"must be one of {tuple(PHASE_CODES)}"
+            )
         x = tuple(float(v) for v in self.x)
         if not all(math.isfinite(v) for v in x):
             raise ParameterError("initial.x", x, "must be finite")
         object.__setattr__(self, "x", x)
 
 
-def apex_state(y: float, dx: float, gamma: float = 0.0, dgamma: float = 0.0,
-               psi: float = 0.0, dpsi: float = 0.0, x: float = 0.0) -> InitialState:
+def apex_state(
+    y: float,
+    dx: float,
+    gamma: float = 0.0,
+    dgamma: float = 0.0,
+    psi: float = 0.0,
+    dpsi: float = 0.0,
+    x: float = 0.0,
+) -> InitialState:
     """A flight state at the apex (ẏ = 0), starting in ``descent``.
 
     Parameters
@@ -184,8 +192,10 @@ def rk4_step(f, x, u, h: float, params: HopperParams) -> list:
     k3 = f([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, params)
     k4 = f([a + h * b for a, b in zip(x, k3, strict=True)], u, params)
     h6 = h / 6.0
-    return [a + h6 * (b + 2.0 * c + 2.0 * d + e)
-            for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)]
+    return [
+        a + h6 * (b + 2.0 * c + 2.0 * d + e)
+        for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)
+    ]
 
 
 def integrate_fixed(f, x0, u, dt: float, n_steps: int, params: HopperParams) -> np.ndarray:
@@ -288,7 +298,10 @@ class SimRecord:
         np.savez_compressed(
             path,
             schema_version=np.array(RECORD_SCHEMA_VERSION),
-            t=self.t, phase=self.phase, state=self.state, u=self.u,
+            t=self.t,
+            phase=self.phase,
+            state=self.state,
+            u=self.u,
             event_kind=np.array([e["kind"] for e in self.events], dtype="U16"),
             event_state=np.array([e["state"] for e in self.events]).reshape(-1, FLIGHT_DIM),
             failure=np.array(json.dumps(self.failure)),
@@ -303,10 +316,14 @@ class SimRecord:
         with np.load(Path(path), allow_pickle=False) as z:
             version = int(z["schema_version"])
             if version != RECORD_SCHEMA_VERSION:
-                raise ParameterError("schema_version", version,
-                                     f"is expected to be {RECORD_SCHEMA_VERSION}")
-            keys = [k[6:] for k in z.files if k.startswith("event_") and k not in
-                    ("event_kind", "event_state")]
+                raise ParameterError(
+                    "schema_version", version, f"is expected to be {RECORD_SCHEMA_VERSION}"
+                )
+            keys = [
+                k[6:]
+                for k in z.files
+                if k.startswith("event_") and k not in ("event_kind", "event_state")
+            ]
             events = []
             for i, kind in enumerate(z["event_kind"]):
                 e = {"kind": str(kind), "state": z["event_state"][i].tolist()}
@@ -315,8 +332,15 @@ class SimRecord:
                     if not math.isnan(v):
                         e[k] = int(v) if k == "row" else v
                 events.append(e)
-            return cls(z["t"], z["phase"], z["state"], z["u"], events,
-                       json.loads(str(z["failure"])), json.loads(str(z["meta"])))
+            return cls(
+                z["t"],
+                z["phase"],
+                z["state"],
+                z["u"],
+                events,
+                json.loads(str(z["failure"])),
+                json.loads(str(z["meta"])),
+            )
 
 
 def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
@@ -458,8 +482,9 @@ def simulate(
     liftoffs = 0
     pad = [0.0] * (FLIGHT_DIM - len(x))
     obs = _observe(phase, x, t, params, src)
-    events.append({"kind": "start", "t": t, "row": 0, "state": x + pad,
-                   **controller.start(obs, dt)})
+    events.append(
+        {"kind": "start", "t": t, "row": 0, "state": x + pad, **controller.start(obs, dt)}
+    )
     while t < config.horizon:
         obs = _observe(phase, x, t, params, src)
         cmd = controller.command(obs)
@@ -476,8 +501,9 @@ def simulate(
             if hit is None or hit[2].reset is not None:
                 break
             s, x_e, guard = hit
-            events.append({"kind": guard.name, "t": t + s, "row": len(rows),
-                           "state": list(x_e) + pad})
+            events.append(
+                {"kind": guard.name, "t": t + s, "row": len(rows), "state": list(x_e) + pad}
+            )
             phase = table[guard.target]
             if guard.name == "apex" and liftoffs >= config.hops:
                 done = True
@@ -507,8 +533,9 @@ def simulate(
                 ev.update(controller.on_liftoff(obs))
             events.append(ev)
         reason = _failure(phase.contact, x, u_check, params, lim)
-        if reason is None and t - t_phase > (lim.max_flight_time if phase.contact == "flight"
-                                             else lim.max_stance_time):
+        if reason is None and t - t_phase > (
+            lim.max_flight_time if phase.contact == "flight" else lim.max_stance_time
+        ):
             reason = "no_touchdown" if phase.contact == "flight" else "stuck_in_stance"
         if reason is not None:
             failure = {"reason": reason, "t": t, "phase": phase.name}
@@ -519,13 +546,25 @@ def simulate(
     arr = np.array(rows, dtype=float)
     meta = {
         "params": params.to_dict(),
-        "config": {"dt": dt, "hops": config.hops, "horizon": config.horizon,
-                   "limits": asdict(lim), "contact": asdict(config.contact)},
+        "config": {
+            "dt": dt,
+            "hops": config.hops,
+            "horizon": config.horizon,
+            "limits": asdict(lim),
+            "contact": asdict(config.contact),
+        },
         "noise": noise.to_dict(),
         "seed": int(seed),
         "initial": {"phase": initial.phase, "x": list(initial.x)},
         "controller": {"name": controller.name, **controller.summary()},
         "wall_time": time.perf_counter() - wall0,
     }
-    return SimRecord(arr[:, 0], arr[:, 1].astype(np.int8), arr[:, 2:2 + FLIGHT_DIM],
-                     arr[:, 2 + FLIGHT_DIM:], events, failure, meta)
+    return SimRecord(
+        arr[:, 0],
+        arr[:, 1].astype(np.int8),
+        arr[:, 2 : 2 + FLIGHT_DIM],
+        arr[:, 2 + FLIGHT_DIM :],
+        events,
+        failure,
+        meta,
+    )

@@ -16,9 +16,10 @@ I_γ = m l_plan² in stance, J_leg in flight. ``feedback=False`` gives the paper
 **Attitude.** The plain stance problem does not regulate ψ: the flight swing turns the
 body by −(J_leg/I_b)·Δγ every hop. Cancelling that with the augmented core problem
 (``AttitudeTarget``) needs more hip torque than τ_max and collapses the free stance time
-(see docs/simulator.md), so ψ is regulated through the liftoff angle: the stance plan ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations
-on the closed-form ρ_u = 0 plan, clipped to ±``max_liftoff_shift``) so that the predicted
-body angle at the next touchdown moves a fraction ``attitude_gain`` of the way to ψ_d.
+(see docs/simulator.md), so ψ is regulated through the liftoff angle: the stance plan
+ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations on the closed-form ρ_u = 0
+plan, clipped to ±``max_liftoff_shift``) so that the predicted body angle at the next
+touchdown moves a fraction ``attitude_gain`` of the way to ψ_d.
 
 **Plan/plant mismatch.**
 - The stance plan runs out before the plant lifts off: the actuator goes passive
@@ -100,12 +101,25 @@ class FeedbackGains:
     grace_time: float = 0.02  # s
 
     def __post_init__(self) -> None:
-        for name in ("kp_l", "kd_l", "kp_gamma", "kd_gamma", "kp_psi", "kd_psi", "kp_hold",
-                     "kd_hold", "grace_time"):
-            object.__setattr__(self, name, check_positive(f"gains.{name}", getattr(self, name),
-                                                          allow_zero=True))
-        object.__setattr__(self, "filter_time",
-                           check_positive("gains.filter_time", self.filter_time, allow_zero=True))
+        for name in (
+            "kp_l",
+            "kd_l",
+            "kp_gamma",
+            "kd_gamma",
+            "kp_psi",
+            "kd_psi",
+            "kp_hold",
+            "kd_hold",
+            "grace_time",
+        ):
+            object.__setattr__(
+                self, name, check_positive(f"gains.{name}", getattr(self, name), allow_zero=True)
+            )
+        object.__setattr__(
+            self,
+            "filter_time",
+            check_positive("gains.filter_time", self.filter_time, allow_zero=True),
+        )
 
 
 @dataclass(frozen=True)
@@ -196,8 +210,12 @@ class BVPController(Controller):
 
     name = "bvp"
 
-    def __init__(self, params: HopperParams | None = None, gait: GaitTarget | None = None,
-                 config: BVPControllerConfig | None = None):
+    def __init__(
+        self,
+        params: HopperParams | None = None,
+        gait: GaitTarget | None = None,
+        config: BVPControllerConfig | None = None,
+    ):
         self.p = params or HopperParams()
         self.gait = gait or GaitTarget()
         self.cfg = config or BVPControllerConfig()
@@ -300,11 +318,24 @@ class BVPController(Controller):
         self.plan = self._sample(traj, obs.t)
         self.plan_psi0 = obs.psi
         elapsed = time.perf_counter() - t0
-        self.solves.append({"kind": "stance", "t": obs.t, "success": bool(sol.success),
-                            "status": int(sol.status), "time": elapsed,
-                            "solver_time": sol.solve_time, "duration": traj.duration})
-        info.update(solve_time=elapsed, solve_ok=float(sol.success), fallback=fallback,
-                    plan_duration=traj.duration, liftoff_shift=shift)
+        self.solves.append(
+            {
+                "kind": "stance",
+                "t": obs.t,
+                "success": bool(sol.success),
+                "status": int(sol.status),
+                "time": elapsed,
+                "solver_time": sol.solve_time,
+                "duration": traj.duration,
+            }
+        )
+        info.update(
+            solve_time=elapsed,
+            solve_ok=float(sol.success),
+            fallback=fallback,
+            plan_duration=traj.duration,
+            liftoff_shift=shift,
+        )
         return info
 
     def on_liftoff(self, obs: Observation) -> dict:
@@ -335,10 +366,18 @@ class BVPController(Controller):
         values = {"gamma": gam, "dgamma": dgam, "tau": p.J_leg * ddgam}
         self.plan = _Plan(obs.t, T, values, ("gamma", "dgamma", "tau"))
         elapsed = time.perf_counter() - t0
-        self.solves.append({"kind": "flight", "t": obs.t, "success": True, "status": 0,
-                            "time": elapsed, "solver_time": elapsed, "duration": T})
-        info.update(gamma_d=self.gamma_d, flight_plan_ok=1.0, solve_time=elapsed,
-                    plan_duration=T)
+        self.solves.append(
+            {
+                "kind": "flight",
+                "t": obs.t,
+                "success": True,
+                "status": 0,
+                "time": elapsed,
+                "solver_time": elapsed,
+                "duration": T,
+            }
+        )
+        info.update(gamma_d=self.gamma_d, flight_plan_ok=1.0, solve_time=elapsed, plan_duration=T)
         return info
 
     # --- the command --------------------------------------------------------------------
@@ -360,16 +399,23 @@ class BVPController(Controller):
             F, tau, l, dl, gam, dgam, psi, dpsi = plan.at(obs.t)
             if not fb:
                 return F, tau
-            e = self._filter([obs.l - l, obs.dl - dl, obs.gamma - gam, obs.dgamma - dgam,
-                              obs.psi - (self.plan_psi0 + psi), obs.dpsi - dpsi])
+            e = self._filter(
+                [
+                    obs.l - l,
+                    obs.dl - dl,
+                    obs.gamma - gam,
+                    obs.dgamma - dgam,
+                    obs.psi - (self.plan_psi0 + psi),
+                    obs.dpsi - dpsi,
+                ]
+            )
             F -= p.m * (g.kp_l * e[0] + g.kd_l * e[1])
             tau -= p.m * l * l * (g.kp_gamma * e[2] + g.kd_gamma * e[3])
             tau += g.kp_psi * e[4] + g.kd_psi * e[5]
             return F, tau
         if plan is None or obs.t > plan.t0 + plan.T + g.grace_time:
             # flight plan over, no touchdown yet: hold the touchdown angle
-            return 0.0, -p.J_leg * (g.kp_hold * (obs.gamma - self.gamma_d)
-                                    + g.kd_hold * obs.dgamma)
+            return 0.0, -p.J_leg * (g.kp_hold * (obs.gamma - self.gamma_d) + g.kd_hold * obs.dgamma)
         if obs.t > plan.t0 + plan.T:  # grace: the plan ends with γ̈ = 0, continue its rate
             gam = self.gamma_d + self.dgamma_td * (obs.t - plan.t0 - plan.T)
             dgam, tau = self.dgamma_td, 0.0
@@ -388,12 +434,20 @@ class BVPController(Controller):
             if not v:
                 return {"count": 0}
             a = np.asarray(v)
-            return {"count": int(a.size), "median_s": float(np.median(a)),
-                    "max_s": float(a.max()), "total_s": float(a.sum())}
+            return {
+                "count": int(a.size),
+                "median_s": float(np.median(a)),
+                "max_s": float(a.max()),
+                "total_s": float(a.sum()),
+            }
 
-        return {"stance_solves": stats(st), "flight_plans": stats(fl),
-                "stance_failures": sum(1 for s in self.solves
-                                       if s["kind"] == "stance" and not s["success"])}
+        return {
+            "stance_solves": stats(st),
+            "flight_plans": stats(fl),
+            "stance_failures": sum(
+                1 for s in self.solves if s["kind"] == "stance" and not s["success"]
+            ),
+        }
 
 
 def default_bvp_config(**changes) -> BVPControllerConfig:

@@ -66,15 +66,17 @@ class PDGains:
 
     def __post_init__(self) -> None:
         for name in ("kp_flight", "kv_flight", "kp_stance", "kv_stance", "k_dx"):
-            object.__setattr__(self, name, check_positive(f"gains.{name}", getattr(self, name),
-                                                          allow_zero=True))
+            object.__setattr__(
+                self, name, check_positive(f"gains.{name}", getattr(self, name), allow_zero=True)
+            )
         if self.T_s is not None:
             object.__setattr__(self, "T_s", check_positive("gains.T_s", self.T_s))
         object.__setattr__(self, "psi_d", check_finite("gains.psi_d", self.psi_d))
 
 
-PAPER_GAINS = PDGains(kp_flight=5.0, kv_flight=1.5, kp_stance=5.0, kv_stance=1.0, k_dx=0.05,
-                      T_s=None)
+PAPER_GAINS = PDGains(
+    kp_flight=5.0, kv_flight=1.5, kp_stance=5.0, kv_stance=1.0, k_dx=0.05, T_s=None
+)
 
 
 class PDController(Controller):
@@ -91,8 +93,12 @@ class PDController(Controller):
 
     name = "pd"
 
-    def __init__(self, params: HopperParams | None = None, gait: GaitTarget | None = None,
-                 gains: PDGains | None = None):
+    def __init__(
+        self,
+        params: HopperParams | None = None,
+        gait: GaitTarget | None = None,
+        gains: PDGains | None = None,
+    ):
         self.p = params or HopperParams()
         self.gait = gait or GaitTarget()
         self.gains = gains or PDGains()
@@ -121,8 +127,11 @@ class PDController(Controller):
     def _thrust(self, obs: Observation) -> float:
         p = self.p
         e_d = p.m * p.g * self.gait.apex + 0.5 * p.m * self.gait.dx**2
-        e_b = (0.5 * p.m * (obs.dl**2 + obs.l**2 * obs.dgamma**2)
-               + p.m * p.g * obs.l * math.cos(obs.gamma) + 0.5 * p.k * (p.l0 - obs.l) ** 2)
+        e_b = (
+            0.5 * p.m * (obs.dl**2 + obs.l**2 * obs.dgamma**2)
+            + p.m * p.g * obs.l * math.cos(obs.gamma)
+            + 0.5 * p.k * (p.l0 - obs.l) ** 2
+        )
         stroke = max(p.l0 - obs.l, 1e-3 * p.l0)
         v_bar = 2.0 / math.pi * math.sqrt(p.k / p.m) * stroke
         return min(max((e_d - e_b) / stroke + p.c * v_bar, 0.0), p.F_max)
