@@ -11,7 +11,7 @@ Examples
 Writes ``metrics.json`` and, unless ``--no-figures``, ``fig3_pd_states.png``,
 ``fig4_pd_torque.png``, ``fig5_pd_jerk.png``, ``fig6_bvp_states.png``,
 ``fig7_bvp_torque.png`` and ``fig8_bvp_jerk.png``. Exit status: 0 if every run completed
-its hops, 1 if one failed, 2 for bad arguments.
+its hops, 1 if one failed, 2 for bad arguments, 4 if the output cannot be written.
 """
 
 from __future__ import annotations
@@ -41,6 +41,11 @@ from trajlib import (
     simulate,
     summarize,
 )
+
+EXIT_OK = 0
+EXIT_RUN_FAILED = 1  # a run ended with a failure before its hops
+EXIT_USAGE = 2  # bad arguments (argparse uses 2 too)
+EXIT_IO = 4  # the output directory or a file in it cannot be written
 
 FIGURES = {"pd": (3, 4, 5), "bvp": (6, 7, 8)}
 FIGURE_HOP = 0.5  # figures show the hop at this fraction of the run
@@ -144,6 +149,17 @@ def plot_run(rec: SimRecord, name: str, out: Path) -> list[Path]:
     return files
 
 
+def _seed(text: str) -> int:
+    """argparse type of ``--seed``: a non-negative integer (numpy's generators need one)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hopper-sim", description=__doc__.split("\n")[0])
     p.add_argument("--controller", choices=("pd", "bvp", "both"), default="both")
@@ -154,7 +170,7 @@ def _parser() -> argparse.ArgumentParser:
         default=1.0,
         help="noise level, multiple of trajlib.noise.NoiseModel() (default 1)",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed, >= 0 (default 0)")
     p.add_argument("--dt", type=float, default=1e-4, help="time step, s")
     p.add_argument("--convention", choices=("consistent", "paper"), default="consistent")
     p.add_argument("--no-feedback", action="store_true", help="BVP controller open loop")
@@ -169,17 +185,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    """Parse arguments, run, write; returns the exit status."""
-    args = _parser().parse_args(argv)
-    try:
-        params, gait = HopperParams(), GaitTarget()
-        config = SimConfig(dt=args.dt, hops=args.hops)
-        noise = NoiseModel().scaled(args.noise)
-    except TrajlibError as exc:
-        print(f"hopper-sim: {exc}", file=sys.stderr)
-        return 2
-    args.out.mkdir(parents=True, exist_ok=True)
+def _run(args, params: HopperParams, gait: GaitTarget, config: SimConfig, noise) -> int:
+    """Run the controllers, write metrics, figures and records; returns the exit status."""
     result = {
         "hops": args.hops,
         "noise_level": args.noise,
@@ -188,7 +195,7 @@ def main(argv=None) -> int:
         "params": params.to_dict(),
         "runs": {},
     }
-    status = 0
+    status = EXIT_OK
     for name, make in _controllers(args, params, gait).items():
         rec = simulate(make(), params, config, noise, args.seed)
         result["runs"][name] = summarize(rec, gait)
@@ -197,7 +204,7 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         if rec.failure is not None:
-            status = 1
+            status = EXIT_RUN_FAILED
         if args.save_records:
             rec.save(args.out / f"{name}.npz")
         if not args.no_figures and len(rec.events_of("touchdown")) >= 2:
@@ -224,6 +231,24 @@ def main(argv=None) -> int:
     path.write_text(json.dumps(result, indent=1, default=float))
     print(f"wrote {path}", file=sys.stderr)
     return status
+
+
+def main(argv=None) -> int:
+    """Parse arguments, run, write; returns the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        params, gait = HopperParams(), GaitTarget()
+        config = SimConfig(dt=args.dt, hops=args.hops)
+        noise = NoiseModel().scaled(args.noise)
+    except TrajlibError as exc:
+        print(f"hopper-sim: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)  # fail before the runs, not after
+        return _run(args, params, gait, config, noise)
+    except OSError as exc:
+        print(f"hopper-sim: cannot write the output in {args.out}: {exc}", file=sys.stderr)
+        return EXIT_IO
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 import json
 
-from jobs.simulate import main
+import pytest
+
+from jobs.simulate import EXIT_IO, EXIT_USAGE, main
 
 
 def test_cli_writes_metrics_and_figures(tmp_path):
@@ -14,4 +16,22 @@ def test_cli_writes_metrics_and_figures(tmp_path):
 
 
 def test_cli_rejects_bad_noise(tmp_path):
-    assert main(["--noise", "-1", "--out", str(tmp_path)]) == 2
+    assert main(["--noise", "-1", "--out", str(tmp_path)]) == EXIT_USAGE
+
+
+@pytest.mark.parametrize("seed", ["-1", "1.5", "abc"])
+def test_cli_rejects_bad_seed(tmp_path, capsys, seed):
+    with pytest.raises(SystemExit) as exc:
+        main(["--seed", seed, "--out", str(tmp_path)])
+    assert exc.value.code == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "--seed: must be a non-negative integer" in err and "Traceback" not in err
+
+
+def test_cli_unwritable_out_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    status = main(["--hops", "1", "--no-figures", "--out", str(blocker / "sub")])
+    assert status == EXIT_IO
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hopper-sim: cannot write the output") and "\n" not in err
