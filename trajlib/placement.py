@@ -14,6 +14,7 @@ __all__ = [
     "FOOT_PLACEMENT_GAIN",
     "foot_placement",
     "touchdown_angle",
+    "target_angle",
     "flight_time",
     "apex_vertical_speed",
 ]
@@ -60,6 +61,34 @@ def touchdown_angle(x_f, params: HopperParams):
     if np.any(~np.isfinite(x_f)) or np.any(np.abs(x_f) >= params.l0):
         raise ParameterError("x_f", x_f, f"must be finite with |x_f| < l0 = {params.l0} m")
     return np.arcsin(x_f / params.l0)
+
+
+def target_angle(dx, dx_d, T_s, params: HopperParams, *, k_dx: float, max_fraction: float):
+    """Touchdown angle from the forward speed: Raibert's placement, clipped, as an angle, rad.
+
+    γ_d = asin(x_f / l0) with x_f = :func:`foot_placement` clipped to ±``max_fraction``·l0.
+
+    Parameters
+    ----------
+    dx : float
+        Current forward speed, m/s.
+    dx_d : float
+        Desired forward speed, m/s.
+    T_s : float
+        Expected stance duration, s.
+    params : HopperParams
+    k_dx : float
+        Speed-error gain, s.
+    max_fraction : float
+        Largest |x_f| as a fraction of l0, in (0, 1).
+
+    Returns
+    -------
+    float
+    """
+    x_f = float(foot_placement(dx, dx_d, T_s, k_dx))
+    lim = max_fraction * params.l0
+    return float(touchdown_angle(min(max(x_f, -lim), lim), params))
 
 
 def flight_time(y_lo, dy_lo, y_td, params: HopperParams):

@@ -55,7 +55,7 @@ from ..bvp import (
 from ..errors import ParameterError
 from ..flight import flight_quintic
 from ..params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
-from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time, foot_placement
+from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time, target_angle
 from ..quintic import quintic_eval
 from .base import Controller, Observation
 from .pd import MAX_PLACEMENT_FRACTION
@@ -233,9 +233,14 @@ class BVPController(Controller):
 
     def target_angle(self, dx: float) -> float:
         """Touchdown angle γ_d from the forward speed, rad (as the PD controller)."""
-        x_f = float(foot_placement(dx, self.gait.dx, self.T_s, self.cfg.k_dx))
-        lim = MAX_PLACEMENT_FRACTION * self.p.l0
-        return math.asin(min(max(x_f, -lim), lim) / self.p.l0)
+        return target_angle(
+            dx,
+            self.gait.dx,
+            self.T_s,
+            self.p,
+            k_dx=self.cfg.k_dx,
+            max_fraction=MAX_PLACEMENT_FRACTION,
+        )
 
     def _boundary(self, td: TouchdownState, shift: float) -> StanceBoundary:
         b = stance_boundary(td, self.p, self.gait, self.cfg.convention)

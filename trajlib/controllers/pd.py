@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 
 from ..params import GaitTarget, HopperParams, check_finite, check_positive
-from ..placement import foot_placement
+from ..placement import target_angle
 from .base import Controller, Observation
 
 __all__ = ["PDGains", "PDController", "PAPER_GAINS"]
@@ -108,10 +108,15 @@ class PDController(Controller):
         self.t_touchdown: float | None = None
 
     def target_angle(self, dx: float) -> float:
-        """Touchdown angle γ_d from the forward speed, rad."""
-        x_f = float(foot_placement(dx, self.gait.dx, self.T_s, self.gains.k_dx))
-        lim = MAX_PLACEMENT_FRACTION * self.p.l0
-        return math.asin(min(max(x_f, -lim), lim) / self.p.l0)
+        """Touchdown angle γ_d from the forward speed, rad (see ``placement.target_angle``)."""
+        return target_angle(
+            dx,
+            self.gait.dx,
+            self.T_s,
+            self.p,
+            k_dx=self.gains.k_dx,
+            max_fraction=MAX_PLACEMENT_FRACTION,
+        )
 
     def on_liftoff(self, obs: Observation) -> dict:
         if self.gains.T_s is None and self.t_touchdown is not None:
