@@ -65,6 +65,10 @@ __all__ = ["FeedbackGains", "BVPControllerConfig", "BVPController", "PLAN_SAMPLE
 PLAN_SAMPLES = 2001  # samples of each plan for the linear interpolation of the feedforward
 _SECANT_ITERATIONS = 4  # of the liftoff-angle search
 _SECANT_STEP = 0.01  # rad, first trial shift of the liftoff angle
+# m/s: the measured ẏ at touchdown is clamped to ≤ −this before planning, since the
+# stance boundary needs a falling CoM (TouchdownState rejects ẏ ≥ 0) and measurement
+# noise can make a grazing touchdown read ẏ ≥ 0
+MIN_TOUCHDOWN_SINK_SPEED = 1e-6
 _PLAN_CHANNELS = ("F_act", "tau", "l", "dl", "gamma", "dgamma", "psi", "dpsi")
 
 
@@ -306,14 +310,13 @@ class BVPController(Controller):
         self.stance = True
         self._ef = [0.0] * 6
         t0 = time.perf_counter()
-        td = TouchdownState(obs.gamma, obs.dx, min(obs.dy, -1e-6))
+        td = TouchdownState(obs.gamma, obs.dx, min(obs.dy, -MIN_TOUCHDOWN_SINK_SPEED))
         shift = self._liftoff_shift(td, obs)
         b = self._boundary(td, shift)
         T = None if self.cfg.free_time else self._fixed_time()
         problem = StanceProblem(b, self.p, self.cfg.cost, T=T, dpsi0=obs.dpsi)
+        # solve_stance itself restarts from the closed-form seed when the warm start fails
         sol = solve_stance(problem, self.cfg.solver, warm_start=self._warm)
-        if not sol.success and self._warm is not None:
-            sol = solve_stance(problem, self.cfg.solver)
         if sol.success:
             traj, fallback = sol.trajectory, 0
             self._warm = sol
@@ -331,6 +334,8 @@ class BVPController(Controller):
                 "status": int(sol.status),
                 "time": elapsed,
                 "solver_time": sol.solve_time,
+                "seed": sol.seed,
+                "method": sol.method,
                 "duration": traj.duration,
             }
         )
