@@ -45,6 +45,7 @@ from trajlib import (
     GaitTarget,
     HopperParams,
     IllPosedProblemError,
+    ParameterError,
     SolverOptions,
     StanceCost,
     StanceProblem,
@@ -73,6 +74,7 @@ DEFAULT_SHARD_SIZE = 16  # grid points per shard: each shard has one cold start
 DEFAULT_HELDOUT_RANDOM = 64  # random held-out points
 DEFAULT_HELDOUT_SEED = 20240501
 DEFAULT_SAFETY_FACTOR = 2.0  # held-out estimate = this × the largest error seen in a cell
+MIN_AXIS_POINTS = 2  # an axis with fewer values is a constant
 PRESETS = ("default", "large")
 
 
@@ -319,6 +321,26 @@ def _table(raw: dict, key: str) -> dict:
     return v
 
 
+def _number(value: Any, key: str) -> float:
+    """A finite real number (not a bool, not a string), else GridSpecError naming ``key``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise GridSpecError(f"`{key}` is expected to be a finite number, but got {value!r}.")
+    return float(value)
+
+
+def _integer(value: Any, key: str, lo: int) -> int:
+    """An integer >= ``lo`` (not a bool, not a float), else GridSpecError naming ``key``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise GridSpecError(f"`{key}` is expected to be an integer >= {lo}, but got {value!r}.")
+    return value
+
+
+def _boolean(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise GridSpecError(f"`{key}` is expected to be true or false, but got {value!r}.")
+    return value
+
+
 def _axis(name: str, raw: Any) -> AxisSpec:
     if name not in INPUTS:
         raise GridSpecError(
@@ -339,16 +361,14 @@ def _axis(name: str, raw: Any) -> AxisSpec:
             raise GridSpecError(f"`axes.{name}` gives both `values` and a range.")
         values = raw["values"]
     else:
-        try:
-            start, stop, count = float(raw["start"]), float(raw["stop"]), raw["count"]
-        except KeyError as exc:
+        missing = [k for k in ("start", "stop", "count") if k not in raw]
+        if missing:
             raise GridSpecError(
-                f"`axes.{name}` needs `values`, or `start`, `stop` and `count` (missing {exc})."
-            ) from None
-        if not isinstance(count, int) or isinstance(count, bool):
-            raise GridSpecError(
-                f"`axes.{name}.count` is expected to be an integer, but got {count!r}."
+                f"`axes.{name}` needs `values`, or `start`, `stop` and `count` (missing {missing})."
             )
+        start = _number(raw["start"], f"axes.{name}.start")
+        stop = _number(raw["stop"], f"axes.{name}.stop")
+        count = _integer(raw["count"], f"axes.{name}.count", MIN_AXIS_POINTS)
         values = np.linspace(start, stop, count).tolist()
     try:
         arr = np.asarray(values, dtype=float)
@@ -367,11 +387,15 @@ def _axis(name: str, raw: Any) -> AxisSpec:
 
 
 def _build(cls, raw: dict, key: str):
+    """``cls(**raw)``; any rejection becomes a GridSpecError naming ``key.<field>``."""
     try:
         return cls(**raw)
-    except TrajlibError as exc:
-        raise GridSpecError(f"`{key}`: {exc}") from exc
-    except TypeError as exc:
+    except ParameterError as exc:
+        # The core names the field in its own terms (e.g. `options.max_nodes`).
+        leaf = exc.field.split(".")[-1]
+        name = f"{key}.{leaf}" if leaf in raw else f"{key} ({exc.field})"
+        raise GridSpecError(f"`{name}` {exc.reason}, but got {exc.value!r}.") from exc
+    except (TrajlibError, TypeError, ValueError) as exc:
         raise GridSpecError(f"`{key}`: {exc}") from exc
 
 
@@ -416,11 +440,7 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
             )
         if k in axes_raw:
             raise GridSpecError(f"`{k}` is both an axis and a constant.")
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise GridSpecError(
-                f"`constants.{k}` is expected to be a finite number, but got {v!r}."
-            )
-        constants[k] = float(v)
+        constants[k] = _number(v, f"constants.{k}")
     given = set(constants) | set(axes_raw)
     for k in ("gamma", "dx"):
         if k not in given:
@@ -434,23 +454,20 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
         lib.get("time_samples", DEFAULT_TIME_SAMPLES),
         lib.get("shard_size", DEFAULT_SHARD_SIZE),
     )
-    for key, v, lo in (("library.time_samples", ts, 2), ("library.shard_size", ss, 1)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-            raise GridSpecError(f"`{key}` is expected to be an integer >= {lo}, but got {v!r}.")
+    ts = _integer(ts, "library.time_samples", 2)
+    ss = _integer(ss, "library.shard_size", 1)
     ho = _table(raw, "heldout")
-    try:
-        heldout = HeldoutSpec(
-            midpoints=bool(ho.get("midpoints", True)),
-            random_points=int(ho.get("random_points", DEFAULT_HELDOUT_RANDOM)),
-            seed=int(ho.get("seed", DEFAULT_HELDOUT_SEED)),
-            safety_factor=float(ho.get("safety_factor", DEFAULT_SAFETY_FACTOR)),
-        )
-    except (TypeError, ValueError) as exc:
-        raise GridSpecError(f"`heldout`: {exc}") from None
-    if heldout.random_points < 0 or not heldout.safety_factor >= 1:
-        raise GridSpecError(
-            f"`heldout` needs random_points >= 0 and safety_factor >= 1, but got {ho!r}."
-        )
+    safety = _number(ho.get("safety_factor", DEFAULT_SAFETY_FACTOR), "heldout.safety_factor")
+    if not safety >= 1:
+        raise GridSpecError(f"`heldout.safety_factor` is expected to be >= 1, but got {safety!r}.")
+    heldout = HeldoutSpec(
+        midpoints=_boolean(ho.get("midpoints", True), "heldout.midpoints"),
+        random_points=_integer(
+            ho.get("random_points", DEFAULT_HELDOUT_RANDOM), "heldout.random_points", 0
+        ),
+        seed=_integer(ho.get("seed", DEFAULT_HELDOUT_SEED), "heldout.seed", 0),
+        safety_factor=safety,
+    )
     name, desc = raw.get("name", "unnamed"), raw.get("description", "")
     if not isinstance(name, str) or not isinstance(desc, str):
         raise GridSpecError("`name` and `description` must be strings.")
