@@ -14,7 +14,8 @@ one length per axis; ``N`` the number of normalised-time samples, 101 by default
     /entries/flat           G + (2, 4, N) float64: [l, γ] × d^k/ds^k, k = 0..3 (jerk)
     /entries/psi            G + (3, N) float64: ψ−ψ0−ψ̇0·T·s, dψ/ds−ψ̇0·T, d²ψ/ds²
     /entries/duration       G float64: stance time T, s
-    /records/<field>        G: status, residuals, cost, iterations, branch, margins, ...
+    /records/<field>        G: status, residuals, cost, iterations, branch, margins,
+                            seed and method (since 1.1; read as 0 = unknown from 1.0), ...
     /heldout/...            held-out points, observed errors, per-cell error estimate
 
 Derivatives are with respect to s, so the k-th time derivative is ``flat[..., k, :] /
@@ -33,6 +34,7 @@ Exceptions::
     └── LibraryError
         └── LibraryFormatError (ValueError)   not a valid library of this schema
             ├── LibraryCorruptError           truncated, unreadable or checksum mismatch
+            │   └── LibraryUnreadableError    cannot be opened as HDF5 at all
             ├── SchemaVersionError            another schema or an unsupported major version
             └── IncompleteLibraryError        the completeness flag is not set
 """
@@ -56,7 +58,7 @@ import numpy as np
 
 from .errors import TrajlibError
 from .params import HopperParams
-from .trajectory import CHANNEL_UNITS
+from .trajectory import CHANNEL_UNITS, SampledBackend, Trajectory
 
 __all__ = [
     "SCHEMA_NAME",
@@ -68,6 +70,8 @@ __all__ = [
     "MARGIN_NAMES",
     "RECORD_FIELDS",
     "BRANCH_CODES",
+    "SEED_CODES",
+    "METHOD_CODES",
     "ERROR_CHANNELS",
     "ERROR_UNITS",
     "HELDOUT_MIDPOINT",
@@ -75,6 +79,7 @@ __all__ = [
     "LibraryError",
     "LibraryFormatError",
     "LibraryCorruptError",
+    "LibraryUnreadableError",
     "SchemaVersionError",
     "IncompleteLibraryError",
     "Axis",
@@ -86,10 +91,13 @@ __all__ = [
     "validate_library",
     "data_digests",
     "empty_records",
+    "psi_drift",
+    "entry_trajectory",
+    "fsync_dir",
 ]
 
 SCHEMA_NAME = "hopper-trajlib/stance-library"
-SCHEMA_VERSION = "1.0.0"  # semver: readers accept any 1.x; a new major breaks them
+SCHEMA_VERSION = "1.1.0"  # semver: readers accept any 1.x; a new major breaks them
 SUPPORTED_MAJOR = 1
 DEFAULT_TIME_SAMPLES = 101  # normalised-time samples per entry, s = linspace(0, 1, 101)
 FLAT_OUTPUTS = ("l", "gamma")
@@ -105,6 +113,10 @@ MARGIN_UNITS = {
 }
 MESSAGE_BYTES = 120  # fixed-length ASCII solver messages (h5dump-friendly, no vlen)
 BRANCH_CODES = {"": 0, "fixed": 1, "primary": 2, "outside-window": 3}
+# StanceSolution.seed / .method → /records/seed, /records/method (schema 1.1); 0 = unknown
+# (the solve raised before choosing, or a 1.0 file, which has neither dataset).
+SEED_CODES = {"": 0, "warm": 1, "exact": 2, "homotopy": 3}
+METHOD_CODES = {"": 0, "collocation": 1, "solve_bvp": 2}
 HELDOUT_MIDPOINT = 0  # /heldout/kind: a cell midpoint
 HELDOUT_RANDOM = 1  # /heldout/kind: a uniformly random point
 HDF5_LIBVER = ("v110", "v110")  # v2 object headers: metadata checksums; h5dump >= 1.10
@@ -134,7 +146,22 @@ RECORD_FIELDS: dict[str, tuple[str, str, str]] = {
     "warm_from": (
         "i8",
         "1",
-        "flat C-order index of the entry this one was warm-started from; -1 = closed form",
+        "flat C-order index of the entry whose solution seeded the final attempt; "
+        "-1 = not a warm start (see `seed`)",
+    ),
+    "seed": (
+        "i1",
+        "1",
+        "initial guess of the final attempt: "
+        + ", ".join(f"{v} = {k!r}" for k, v in SEED_CODES.items())
+        + " (added in 1.1)",
+    ),
+    "method": (
+        "i1",
+        "1",
+        "method of the final attempt: "
+        + ", ".join(f"{v} = {k!r}" for k, v in METHOD_CODES.items())
+        + " (added in 1.1)",
     ),
     "feasible": ("i1", "1", "1 if every feasibility margin is >= 0"),
     **{
@@ -143,6 +170,9 @@ RECORD_FIELDS: dict[str, tuple[str, str, str]] = {
     },
 }
 NONDETERMINISTIC = ("records/solve_time", "heldout/solve_time")
+# Record fields added after 1.0, with the minor version that added them: a reader fills
+# them with 0 (unknown) when reading an older 1.x file.
+RECORD_FIELDS_SINCE = {"seed": 1, "method": 1}
 
 # Held-out error channels: max over normalised time of |interpolated − direct| in physical
 # units, and |ΔT| for the duration.
@@ -177,6 +207,10 @@ class LibraryFormatError(LibraryError, ValueError):
 
 class LibraryCorruptError(LibraryFormatError):
     """Truncated or unreadable HDF5, a Fletcher32 failure or a SHA-256 mismatch."""
+
+
+class LibraryUnreadableError(LibraryCorruptError):
+    """The file cannot be opened as HDF5 at all: not HDF5, or truncated."""
 
 
 class SchemaVersionError(LibraryFormatError):
@@ -398,6 +432,57 @@ def empty_records(shape: tuple[int, ...]) -> dict[str, np.ndarray]:
     return out
 
 
+def psi_drift(s: np.ndarray, duration: float, dpsi0: float) -> np.ndarray:
+    """The touchdown drift that ``/entries/psi`` leaves out, shape (3, N).
+
+    The stored ψ rows are the absolute ones minus this: ψ0 + ψ̇0·T·s is removed from ψ
+    (up to ψ0, which is never stored), ψ̇0·T from dψ/ds, and nothing from d²ψ/ds².
+
+    Parameters
+    ----------
+    s : ndarray, shape (N,)
+        Normalised time.
+    duration : float
+        Stance time T, s.
+    dpsi0 : float
+        Body rate at touchdown, rad/s.
+    """
+    s = np.asarray(s, dtype=float)
+    rate = dpsi0 * duration
+    return np.stack([rate * s, np.full_like(s, rate), np.zeros_like(s)])
+
+
+def entry_trajectory(
+    s: np.ndarray,
+    flat: np.ndarray,
+    psi: np.ndarray,
+    duration: float,
+    params: HopperParams,
+    dpsi0: float = 0.0,
+    psi0: float = 0.0,
+) -> Trajectory:
+    """The stance trajectory of one library entry (stored or interpolated samples).
+
+    Parameters
+    ----------
+    s : ndarray, shape (N,)
+    flat : ndarray, shape (2, 4, N)
+        d^k/ds^k of [l, γ], k = 0..3 (the jerk row is not needed by the backend).
+    psi : ndarray, shape (3, N)
+        Stored ψ rows, without the touchdown drift; :func:`psi_drift` is added back.
+    duration : float
+        T, s.
+    params : HopperParams
+    dpsi0 : float
+        Body rate at touchdown, rad/s.
+    psi0 : float
+        Body angle at touchdown, rad.
+    """
+    absolute = np.asarray(psi) + psi_drift(s, duration, dpsi0)
+    backend = SampledBackend(s, np.asarray(flat)[:, :3], absolute)
+    return Trajectory(backend, duration, params, "stance", psi0)
+
+
 # --- provenance --------------------------------------------------------------------------
 
 
@@ -544,7 +629,13 @@ def _json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, allow_nan=True, separators=(",", ":"))
 
 
-def _fsync_dir(directory: Path) -> None:
+def fsync_dir(directory: str | os.PathLike) -> None:
+    """Flush a directory entry (after a rename into it) to disk.
+
+    Used by every atomic publish (the library file, the build job's shard files). A
+    directory that cannot be opened (platforms or filesystems without directory file
+    descriptors) is skipped; an fsync that fails raises OSError.
+    """
     try:
         fd = os.open(directory, os.O_RDONLY)
     except OSError:
@@ -651,7 +742,7 @@ def write_library(path: str | os.PathLike, lib: StanceLibrary) -> Path:
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -705,8 +796,10 @@ def read_library(path: str | os.PathLike, *, verify: bool = True) -> StanceLibra
     ------
     FileNotFoundError
         If there is no file at ``path``.
+    LibraryUnreadableError
+        The file cannot be opened as HDF5 (not HDF5, truncated).
     LibraryCorruptError
-        Truncated or unreadable file, Fletcher32 or SHA-256 mismatch.
+        Unreadable datasets, Fletcher32 or SHA-256 mismatch.
     SchemaVersionError
         Another schema, or an unsupported major version.
     IncompleteLibraryError
@@ -720,7 +813,7 @@ def read_library(path: str | os.PathLike, *, verify: bool = True) -> StanceLibra
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise LibraryCorruptError(
+        raise LibraryUnreadableError(
             f"{str(path)!r} is not a readable HDF5 file ({exc}); it may be truncated or damaged."
         ) from exc
     try:
@@ -741,7 +834,7 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
     if schema != SCHEMA_NAME:
         raise SchemaVersionError(f"`schema` is expected to be {SCHEMA_NAME!r}, but is {schema!r}.")
     version = _attr(f, "schema_version")
-    major, _, _ = _parse_version(version)
+    major, minor, _ = _parse_version(version)
     if major != SUPPORTED_MAJOR:
         raise SchemaVersionError(
             f"`schema_version` {version!r} is not supported: this reader reads "
@@ -776,7 +869,14 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
                 str(ds.attrs.get("description", "")),
             )
         )
-    records = {name: _read(f, f"records/{name}") for name in RECORD_FIELDS}
+    shape = tuple(a.values.size for a in axes)
+    records, filled = {}, set()
+    for name, (dtype, _, _) in RECORD_FIELDS.items():
+        if f"records/{name}" not in f and minor < RECORD_FIELDS_SINCE.get(name, 0):
+            records[name] = np.zeros(shape, dtype=dtype)  # older 1.x file: unknown
+            filled.add(f"records/{name}")
+        else:
+            records[name] = _read(f, f"records/{name}")
     heldout = None
     if "heldout" in f:
         g = f["heldout"]
@@ -817,7 +917,7 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
         attrs=attrs,
     )
     if verify:
-        data = _datasets(lib)
+        data = {k: v for k, v in _datasets(lib).items() if k not in filled}
         if set(data) != set(manifest):
             raise LibraryCorruptError(
                 f"the manifest and the file disagree on {sorted(set(manifest) ^ set(data))}."
@@ -845,11 +945,15 @@ class ValidationReport:
         Empty if the library passed.
     summary : dict
         Coverage and held-out statistics (JSON-able).
+    readable : bool
+        False if the file is missing or cannot be opened as HDF5 at all (then
+        ``problems`` holds that one error); True if it opened, whatever else failed.
     """
 
     path: str
     problems: tuple[str, ...]
     summary: dict
+    readable: bool = True
 
     @property
     def ok(self) -> bool:
@@ -885,7 +989,9 @@ def validate_library(
     summary: dict[str, Any] = {}
     try:
         lib = read_library(path, verify=True)
-    except (LibraryError, OSError) as exc:
+    except (LibraryUnreadableError, OSError) as exc:
+        return ValidationReport(str(path), (f"{type(exc).__name__}: {exc}",), summary, False)
+    except LibraryError as exc:
         return ValidationReport(str(path), (f"{type(exc).__name__}: {exc}",), summary)
     conv = lib.converged
     n = int(conv.size)
