@@ -4,6 +4,9 @@ The stored samples are s-derivatives on a normalised-time grid, so the lookup in
 the samples (at fixed s) and the duration T separately, then rebuilds a trajectory whose
 k-th time derivative is the interpolated d^k/ds^k divided by the interpolated T^k. A point
 is only answered from a cell whose 2^d corners all converged; anything else raises.
+Every answer says whether all the cell's corners are also feasible (``records/feasible``)
+and gives the corners' smallest feasibility margins; with ``require_feasible=True`` a cell
+with an infeasible corner raises too.
 
 Pure NumPy and vectorised over query points, so the service and the library job's
 held-out check share it. ψ is stored relative to the drift ψ0 + ψ̇0·t; the lookup adds the
@@ -14,24 +17,26 @@ Exceptions::
     TrajlibError
     └── LookupFailed (ValueError)
         ├── OutsideGridError       a query point lies outside the grid's box
-        └── UnconvergedCellError   the cell holding the point has a failed corner
+        ├── UnconvergedCellError   the cell holding the point has a failed corner
+        └── InfeasibleCellError    (``require_feasible=True``) the cell has an infeasible corner
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import ParameterError, TrajlibError
-from .library import ERROR_CHANNELS, StanceLibrary
-from .trajectory import SampledBackend, Trajectory
+from .library import ERROR_CHANNELS, MARGIN_NAMES, StanceLibrary, entry_trajectory
+from .trajectory import Trajectory
 
 __all__ = [
     "LookupFailed",
     "OutsideGridError",
     "UnconvergedCellError",
+    "InfeasibleCellError",
     "InterpolatedSamples",
     "LookupResult",
     "StanceLookup",
@@ -51,6 +56,10 @@ class OutsideGridError(LookupFailed):
 
 class UnconvergedCellError(LookupFailed):
     """The grid cell holding a query point has a corner whose solve did not converge."""
+
+
+class InfeasibleCellError(LookupFailed):
+    """The grid cell holding a query point has an infeasible corner (``require_feasible``)."""
 
 
 @dataclass(frozen=True)
@@ -89,11 +98,19 @@ class LookupResult:
         The library's held-out error estimate for the cell, per channel of
         :data:`trajlib.library.ERROR_CHANNELS` (units in ``ERROR_UNITS``); ``None`` where
         the library has no estimate for this cell.
+    feasible : bool
+        True iff every corner of the cell is feasible (``records/feasible``). The
+        interpolated trajectory itself is not re-checked.
+    margins : dict of str to float
+        Per margin of :data:`trajlib.library.MARGIN_NAMES`, the smallest value over the
+        cell's corners (units in ``records/margin_<name>``; >= 0 passes).
     """
 
     trajectory: Trajectory
     cell: tuple[int, ...]
     error_estimate: dict[str, float | None]
+    feasible: bool = True
+    margins: dict[str, float] = field(default_factory=dict)
 
 
 class StanceLookup:
@@ -102,6 +119,9 @@ class StanceLookup:
     Parameters
     ----------
     library : StanceLibrary
+    require_feasible : bool
+        Refuse (:class:`InfeasibleCellError`) points whose cell has an infeasible corner,
+        instead of answering with ``feasible=False``.
 
     Examples
     --------
@@ -110,8 +130,9 @@ class StanceLookup:
     >>> r.trajectory.evaluate([0.0, 0.1], ("F",))                  # doctest: +SKIP
     """
 
-    def __init__(self, library: StanceLibrary):
+    def __init__(self, library: StanceLibrary, *, require_feasible: bool = False):
         self.library = library
+        self.require_feasible = bool(require_feasible)
         self.names = library.axis_names
         self._axes = [a.values for a in library.axes]
         self._lo = np.array([a[0] for a in self._axes])
@@ -119,12 +140,22 @@ class StanceLookup:
         d = len(self._axes)
         # Corner offsets of a d-cube, (2^d, d), in C order of the corners.
         self._offsets = np.array(np.unravel_index(np.arange(2**d), (2,) * d)).T
-        conv = library.converged
-        # A cell is usable iff all its corners converged.
-        ok = np.ones(tuple(n - 1 for n in library.shape), dtype=bool)
-        for off in self._offsets:
-            ok &= conv[tuple(slice(o, o + n - 1) for o, n in zip(off, library.shape, strict=True))]
-        self.cell_ok = ok
+        # A cell is usable iff all its corners converged, feasible iff all are feasible.
+        cshape = tuple(n - 1 for n in library.shape)
+        corner_views = [
+            tuple(slice(o, o + n - 1) for o, n in zip(off, library.shape, strict=True))
+            for off in self._offsets
+        ]
+        self.cell_ok = np.ones(cshape, dtype=bool)
+        self.cell_feasible = np.ones(cshape, dtype=bool)
+        margins = {m: np.full(cshape, np.inf) for m in MARGIN_NAMES}
+        for view in corner_views:
+            self.cell_ok &= library.converged[view]
+            self.cell_feasible &= library.feasible[view]
+            for m in MARGIN_NAMES:
+                # fmin: NaN margins only at failed corners, whose cells are never answered.
+                margins[m] = np.fmin(margins[m], library.records[f"margin_{m}"][view])
+        self.cell_margins = margins
         self._flat = np.nan_to_num(library.flat)  # NaNs only at failed entries, never weighted
         self._psi = np.nan_to_num(library.psi)
         self._T = np.nan_to_num(library.duration)
@@ -193,6 +224,8 @@ class StanceLookup:
         Raises
         ------
         OutsideGridError, UnconvergedCellError
+        InfeasibleCellError
+            With ``require_feasible=True``.
         """
         cell, frac = self.locate(points)
         bad = ~self.cell_ok[tuple(cell.T)]
@@ -203,6 +236,19 @@ class StanceLookup:
                 f"{dict(zip(self.names, self.as_points(points)[i].tolist(), strict=True))} has a "
                 "corner whose solve did not converge; the library cannot answer there."
             )
+        if self.require_feasible:
+            infeasible = ~self.cell_feasible[tuple(cell.T)]
+            if np.any(infeasible):
+                i = int(np.flatnonzero(infeasible)[0])
+                c = tuple(int(k) for k in cell[i])
+                low = {m: float(self.cell_margins[m][c]) for m in MARGIN_NAMES}
+                failing = {m: v for m, v in low.items() if not v >= 0}
+                raise InfeasibleCellError(
+                    f"the grid cell {c} holding the point "
+                    f"{dict(zip(self.names, self.as_points(points)[i].tolist(), strict=True))} "
+                    f"has an infeasible corner (smallest margins {failing}); "
+                    "require_feasible is set."
+                )
         corners = cell[:, None, :] + self._offsets[None, :, :]  # (m, 2^d, d)
         w = np.prod(
             np.where(self._offsets[None] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), axis=2
@@ -246,16 +292,32 @@ class StanceLookup:
         """
         x = self.as_points(points)
         smp = self.interpolate(x)
-        s = self.library.s
-        out = []
-        for i in range(x.shape[0]):
-            T = float(smp.duration[i])
-            rate = self._dpsi0(x[i], dpsi0) * T
-            rel = smp.psi[i]
-            psi = np.stack([rel[0] + rate * s, rel[1] + rate, rel[2]])
-            backend = SampledBackend(s, smp.flat[i, :, :3], psi)
-            out.append(Trajectory(backend, T, self.library.params, "stance", psi0))
-        return out
+        lib = self.library
+        return [
+            entry_trajectory(
+                lib.s,
+                smp.flat[i],
+                smp.psi[i],
+                float(smp.duration[i]),
+                lib.params,
+                self._dpsi0(x[i], dpsi0),
+                psi0,
+            )
+            for i in range(x.shape[0])
+        ]
+
+    def feasibility(self, points) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Whether each point's cell has only feasible corners, and the corners' smallest margins.
+
+        Returns
+        -------
+        feasible : ndarray, shape (m,), bool
+        margins : dict of str to ndarray, shape (m,)
+            Per margin name, the minimum over the cell's corners.
+        """
+        cell, _ = self.locate(points)
+        idx = tuple(cell.T)
+        return self.cell_feasible[idx], {m: self.cell_margins[m][idx] for m in MARGIN_NAMES}
 
     def error_estimate(self, points) -> list[dict[str, float | None]]:
         """The library's held-out error estimate of each point's cell (see LookupResult)."""
@@ -286,10 +348,19 @@ class StanceLookup:
         Raises
         ------
         OutsideGridError, UnconvergedCellError, ParameterError
+        InfeasibleCellError
+            With ``require_feasible=True``, if the cell has an infeasible corner.
         """
         x = self.as_points(point)
         if x.shape[0] != 1:
             raise ParameterError("point", x.shape, "is expected to be one point")
         traj = self.trajectories(x, dpsi0=dpsi0, psi0=psi0)[0]
         cell, _ = self.locate(x)
-        return LookupResult(traj, tuple(int(c) for c in cell[0]), self.error_estimate(x)[0])
+        feasible, margins = self.feasibility(x)
+        return LookupResult(
+            traj,
+            tuple(int(c) for c in cell[0]),
+            self.error_estimate(x)[0],
+            feasible=bool(feasible[0]),
+            margins={m: float(v[0]) for m, v in margins.items()},
+        )
