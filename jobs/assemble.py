@@ -9,7 +9,7 @@ cell's held-out points (its midpoint and any random points in it).
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -18,19 +18,33 @@ from trajlib import (
     RECORD_FIELDS,
     Axis,
     HeldOut,
-    SampledBackend,
     SolveStatus,
     StanceLibrary,
     StanceLookup,
     Trajectory,
+    TrajlibError,
     default_rho_t,
     empty_records,
+    solve_stance,
 )
+
+# Not yet re-exported by trajlib/__init__.py; switch to `from trajlib import ...` once it is.
+from trajlib.library import entry_trajectory
 
 from .grid import GridSpec
 from .shards import GRID, ShardTask, heldout_points
 
-__all__ = ["assemble_grid", "heldout_check", "build_library_object", "channel_errors"]
+__all__ = [
+    "assemble_grid",
+    "heldout_check",
+    "build_library_object",
+    "channel_errors",
+    "FreshPointCheck",
+    "check_fresh_points",
+    "DEFAULT_FRESH_SEED",
+]
+
+DEFAULT_FRESH_SEED = 12345  # seed of check_fresh_points' random points
 
 _TRAJ_CHANNELS = tuple(c for c in ERROR_CHANNELS if c != "T")
 
@@ -96,12 +110,6 @@ def _cost_dict(spec: GridSpec) -> dict:
     return d
 
 
-def _trajectory(flat, psi_rel, T, s, params, dpsi0) -> Trajectory:
-    rate = dpsi0 * T
-    psi = np.stack([psi_rel[0] + rate * s, psi_rel[1] + rate, psi_rel[2]])
-    return Trajectory(SampledBackend(s, flat[:, :3], psi), T, params, "stance")
-
-
 def channel_errors(a: Trajectory, b: Trajectory, s: np.ndarray) -> np.ndarray:
     """Per-channel max over normalised time ``s`` of |a − b|, then |ΔT|; (len(ERROR_CHANNELS),)."""
     ea = a.evaluate(s * a.duration, _TRAJ_CHANNELS)
@@ -136,7 +144,7 @@ def heldout_check(
         interp = look.trajectories(points[idx])
         for j, i in enumerate(idx):
             dpsi0 = spec.inputs(points[i])["dpsi0"]
-            direct = _trajectory(flat[i], psi[i], float(duration[i]), lib.s, lib.params, dpsi0)
+            direct = entry_trajectory(lib.s, flat[i], psi[i], float(duration[i]), lib.params, dpsi0)
             error[i] = channel_errors(interp[j], direct, lib.s)
     cshape = tuple(n - 1 for n in lib.shape)
     cell_error = np.full(cshape + (C,), np.nan)
@@ -163,3 +171,71 @@ def build_library_object(spec: GridSpec, results: list[tuple[ShardTask, dict]]) 
     """The complete library of a spec from all its shard results."""
     lib = assemble_grid(spec, results)
     return replace(lib, heldout=heldout_check(spec, lib, results))
+
+
+@dataclass(frozen=True)
+class FreshPointCheck:
+    """Outcome of :func:`check_fresh_points`.
+
+    Attributes
+    ----------
+    tested : int
+        Points whose direct solve converged in a cell the library answers.
+    covered : int
+        Of those, points where every channel's error is within the cell's estimate.
+    skipped : int
+        Points not tested (direct solve failed, or an unconverged or unestimated cell).
+    ratios : ndarray, shape (tested,)
+        Per tested point, the largest error / estimate ratio over the channels.
+    """
+
+    tested: int
+    covered: int
+    skipped: int
+    ratios: np.ndarray
+
+    @property
+    def max_ratio(self) -> float:
+        return float(self.ratios.max()) if self.ratios.size else float("nan")
+
+
+def check_fresh_points(
+    spec: GridSpec, lib: StanceLibrary, n: int, seed: int = DEFAULT_FRESH_SEED
+) -> FreshPointCheck:
+    """Solve ``n`` fresh uniformly random points directly and compare with the lookup.
+
+    An independent check of the held-out estimate: the points come from
+    ``numpy.random.default_rng(seed)``, not from the build's held-out seed. ``spec`` may
+    list its axes in another order than ``lib`` (as :func:`jobs.grid.parse_spec` of the
+    stored, key-sorted ``grid_spec`` does).
+    """
+    from .solve import samples_of  # the worker's sampling, so both sides match exactly
+
+    if sorted(spec.axis_names) != sorted(lib.axis_names):
+        raise ValueError(f"spec axes {spec.axis_names} are not the library's {lib.axis_names}.")
+    order = np.array([lib.axis_names.index(n) for n in spec.axis_names])
+    look = StanceLookup(lib)
+    rng = np.random.default_rng(seed)
+    lo = np.array([a.values[0] for a in lib.axes])
+    hi = np.array([a.values[-1] for a in lib.axes])
+    s = lib.s
+    ratios, covered, skipped = [], 0, 0
+    for x in lo + (hi - lo) * rng.random((n, lo.size)):
+        cell, _ = look.locate(x)
+        est = np.array([np.nan if v is None else v for v in look.error_estimate(x)[0].values()])
+        try:
+            # The stored grid spec is JSON with sorted keys: match the axes by name.
+            problem = spec.problem(x[order])
+        except TrajlibError:  # not a valid problem at this point: nothing to compare
+            skipped += 1
+            continue
+        sol = solve_stance(problem, spec.solver)
+        if not (sol.success and look.cell_ok[tuple(cell[0])] and np.all(np.isfinite(est))):
+            skipped += 1
+            continue
+        flat, psi = samples_of(sol.trajectory, s, problem.dpsi0)
+        direct = entry_trajectory(s, flat, psi, sol.duration, lib.params, problem.dpsi0)
+        err = channel_errors(look.trajectories(x)[0], direct, s)
+        ratios.append(float(np.max(err / est)))
+        covered += bool(np.all(err <= est))
+    return FreshPointCheck(len(ratios), covered, skipped, np.array(ratios))

@@ -5,13 +5,16 @@ Usage::
     hopper-library build [SPEC] --out PATH [--set KEY=VALUE ...] [--workers N]
                          [--scheduler ADDRESS] [--no-progress] [--restart] [--force]
     hopper-library validate PATH [--min-converged F] [--max-residual R] [--json]
+                            [--check-heldout N] [--seed S]
     hopper-library spec [SPEC] [--set KEY=VALUE ...]
 
 SPEC is a TOML file or a preset name (``default``, ``large``; default ``default``). The
 build keeps finished shards in ``PATH.parts/`` and resumes from them; it publishes PATH
-atomically and removes the work directory when done. Exit codes: 0 success, 1 validation
-found problems, 2 usage, 3 bad spec or work directory, 4 unreadable library or I/O error,
-5 a missing optional dependency, 130 interrupted.
+atomically, removes the work directory when done, and then validates what it published.
+Exit codes: 0 success, 1 validation found problems (also after a build: the library is
+published but, e.g., too few entries converged), 2 usage, 3 bad spec or work directory,
+4 unreadable library (missing, not HDF5, truncated) or I/O error, 5 a missing optional
+dependency, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -25,11 +28,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from trajlib import LibraryError, read_library, validate_library, write_library
 
-from .assemble import build_library_object
+from .assemble import DEFAULT_FRESH_SEED, build_library_object, check_fresh_points
 from .execute import MissingExtraError, run_shards
-from .grid import GridSpec, GridSpecError, load_spec, spec_digest
+from .grid import GridSpec, GridSpecError, load_spec, parse_spec, spec_digest
 from .shards import ShardStore, WorkDirError, plan_grid, plan_heldout
 
 __all__ = ["main", "build", "BuildReport", "EXIT_CODES"]
@@ -203,16 +208,47 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--min-converged", type=float, default=0.9, help="fraction, default 0.9")
     v.add_argument("--max-residual", type=float, default=None, help="default: the solver tol")
     v.add_argument("--json", action="store_true", help="print the report as JSON")
+    v.add_argument(
+        "--check-heldout",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also solve N fresh random points and compare them with the error estimate",
+    )
+    v.add_argument("--seed", type=int, default=DEFAULT_FRESH_SEED, help="seed of the fresh points")
     s = sub.add_parser("spec", help="print the normalised grid spec as JSON")
     s.add_argument("spec", nargs="?", default="default")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     return ap
 
 
+def _print_problems(problems) -> None:
+    for p in problems:
+        print(f"PROBLEM: {p}", file=sys.stderr)
+
+
+def _fresh_check(path: Path, n: int, seed: int) -> dict:
+    if n < 1 or seed < 0:
+        raise GridSpecError(f"`--check-heldout` must be >= 1 and `--seed` >= 0, got {n}, {seed}.")
+    lib = read_library(path)
+    chk = check_fresh_points(parse_spec(lib.grid_spec), lib, n, seed)
+    return {
+        "points": n,
+        "seed": seed,
+        "tested": chk.tested,
+        "covered": chk.covered,
+        "skipped": chk.skipped,
+        "max_ratio": chk.max_ratio if chk.tested else None,
+        "median_ratio": float(np.median(chk.ratios)) if chk.tested else None,
+    }
+
+
 def _validate(args) -> int:
     rep = validate_library(
         args.path, min_converged=args.min_converged, max_residual=args.max_residual
     )
+    if rep.readable and args.check_heldout:
+        rep.summary["fresh_check"] = _fresh_check(args.path, args.check_heldout, args.seed)
     if args.json:
         print(
             json.dumps(
@@ -228,9 +264,10 @@ def _validate(args) -> int:
     else:
         for k, val in rep.summary.items():
             print(f"{k}: {val}")
-        for p in rep.problems:
-            print(f"PROBLEM: {p}", file=sys.stderr)
+        _print_problems(rep.problems)
         print(f"{rep.path}: {'OK' if rep.ok else f'{len(rep.problems)} problem(s)'}")
+    if not rep.readable:
+        return EXIT_LIBRARY
     return EXIT_OK if rep.ok else EXIT_INVALID
 
 
@@ -251,17 +288,27 @@ def _build(args) -> int:
     )
     if rep.up_to_date:
         print(f"{rep.path}: already a complete library of this spec (use --force to rebuild)")
-        return EXIT_OK
-    rate = rep.solved / rep.wall_time if rep.wall_time > 0 else float("nan")
-    print(
-        f"{rep.path}: {rep.entries} entries + {rep.heldout} held-out points; solved {rep.solved} "
-        f"in {rep.wall_time:.1f} s ({rate:.1f}/s), {rep.resumed_shards} shards resumed"
-    )
-    summary = validate_library(rep.path).summary
+    else:
+        rate = rep.solved / rep.wall_time if rep.wall_time > 0 else float("nan")
+        print(
+            f"{rep.path}: {rep.entries} entries + {rep.heldout} held-out points; solved "
+            f"{rep.solved} in {rep.wall_time:.1f} s ({rate:.1f}/s), "
+            f"{rep.resumed_shards} shards resumed"
+        )
+    check = validate_library(rep.path)
+    summary = check.summary
     print(
         f"converged {summary.get('converged')}/{summary.get('entries')}, "
         f"feasible {summary.get('feasible')}, worst residual {summary.get('worst_residual')}"
     )
+    if not check.ok:
+        _print_problems(check.problems)
+        print(
+            f"hopper-library: {rep.path} was published but fails validation "
+            f"({len(check.problems)} problem(s))",
+            file=sys.stderr,
+        )
+        return EXIT_LIBRARY if not check.readable else EXIT_INVALID
     return EXIT_OK
 
 

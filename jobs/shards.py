@@ -24,6 +24,9 @@ import numpy as np
 
 from trajlib import TrajlibError
 
+# Not yet re-exported by trajlib/__init__.py; switch to `from trajlib import ...` once it is.
+from trajlib.library import fsync_dir
+
 from .grid import GridSpec
 
 __all__ = [
@@ -155,14 +158,6 @@ def plan_heldout(spec: GridSpec) -> list[ShardTask]:
     return _chunk(HELDOUT, np.arange(points.shape[0], dtype=np.int64), points, spec.shard_size)
 
 
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _atomic_write(path: Path, write) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
@@ -171,7 +166,7 @@ def _atomic_write(path: Path, write) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

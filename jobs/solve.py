@@ -17,14 +17,16 @@ from trajlib import (
     FLAT_ORDERS,
     MARGIN_NAMES,
     MESSAGE_BYTES,
-    RECORD_FIELDS,
-    SampledBackend,
     SolveStatus,
     Trajectory,
+    empty_records,
     feasibility,
     phase_inputs,
     solve_stance,
 )
+
+# Not yet re-exported by trajlib/__init__.py; switch to `from trajlib import ...` once it is.
+from trajlib.library import METHOD_CODES, SEED_CODES, entry_trajectory, psi_drift
 
 from .grid import GridSpec
 from .shards import ShardTask
@@ -33,12 +35,12 @@ __all__ = ["solve_shard", "samples_of", "empty_result"]
 
 
 def empty_result(n: int, n_samples: int) -> dict[str, np.ndarray]:
-    """Result arrays of a shard of ``n`` points, initialised as failed entries."""
-    out = {}
-    for name, (dtype, _, _) in RECORD_FIELDS.items():
-        out[name] = np.full(n, np.nan) if dtype.startswith("f") else np.zeros(n, dtype=dtype)
-    out["status"][:] = SolveStatus.ERROR
-    out["warm_from"][:] = -1
+    """Result arrays of a shard of ``n`` points, initialised as failed entries.
+
+    The record fields come from :func:`trajlib.empty_records`; ``flat`` and ``psi`` are
+    the shard's samples.
+    """
+    out = empty_records((n,))
     out["flat"] = np.full((n, 2, FLAT_ORDERS, n_samples), np.nan)
     out["psi"] = np.full((n, 3, n_samples), np.nan)
     return out
@@ -60,8 +62,7 @@ def samples_of(traj: Trajectory, s: np.ndarray, dpsi0: float) -> tuple[np.ndarra
     d = flat / T ** np.arange(FLAT_ORDERS)[None, :, None]
     Y = np.concatenate([d[:, 0], d[:, 1], d[:, 2]])
     _, u2 = phase_inputs("stance", Y, p)
-    rate0 = dpsi0 * T
-    psi = np.stack([att[0] - rate0 * s, att[1] - rate0, -p.m / p.I_b * u2 * T**2])
+    psi = np.stack([att[0], att[1], -p.m / p.I_b * u2 * T**2]) - psi_drift(s, T, dpsi0)
     return flat, psi
 
 
@@ -72,9 +73,11 @@ def _message(text: str) -> bytes:
 def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
     """Solve a shard's points in order, each warm-started from the last converged one.
 
-    The first point (and any point after a failure with no converged predecessor) starts
-    from the closed form. If a warm-started solve fails for a reason other than its time
-    limit, it is retried once from the closed form.
+    The first point (and any point before the shard's first convergence) starts from the
+    closed form. A warm start that fails is restarted by :func:`trajlib.solve_stance`
+    itself (exact closed-form seed, then a homotopy, then solve_bvp); the record's
+    ``seed`` and ``method`` say which attempt produced it, and ``warm_from`` names the
+    warm neighbour only if the warm start itself succeeded (``seed == "warm"``).
 
     Parameters
     ----------
@@ -94,20 +97,13 @@ def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
         t0 = time.perf_counter()
         try:
             problem = spec.problem(x)
-            used = warm_id if warm is not None else -1
             sol = solve_stance(problem, spec.solver, warm_start=warm)
-            if not sol.success and warm is not None and sol.status != SolveStatus.TIMEOUT:
-                sol = solve_stance(problem, spec.solver)
-                used = -1
             status, message = sol.status, sol.message
             if sol.success:
                 flat, psi = samples_of(sol.trajectory, s, problem.dpsi0)
                 if np.all(np.isfinite(flat)) and np.all(np.isfinite(psi)):
-                    T = sol.duration
-                    rate0 = problem.dpsi0 * T
-                    psi_abs = np.stack([psi[0] + rate0 * s, psi[1] + rate0, psi[2]])
-                    stored = Trajectory(
-                        SampledBackend(s, flat[:, :3], psi_abs), T, problem.params, "stance"
+                    stored = entry_trajectory(
+                        s, flat, psi, sol.duration, problem.params, problem.dpsi0
                     )
                     rep = feasibility(stored)
                     out["flat"][i], out["psi"][i] = flat, psi
@@ -123,7 +119,9 @@ def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
             out["iterations"][i] = sol.iterations
             out["branch"][i] = BRANCH_CODES.get(sol.branch, 0)
             out["n_nodes"][i] = sol.n_nodes
-            out["warm_from"][i] = used
+            out["warm_from"][i] = warm_id if warm is not None and sol.seed == "warm" else -1
+            out["seed"][i] = SEED_CODES.get(sol.seed, 0)
+            out["method"][i] = METHOD_CODES.get(sol.method, 0)
         except Exception as exc:  # noqa: BLE001 - a solve that raises is a recorded failure
             status, message = SolveStatus.ERROR, f"{type(exc).__name__}: {exc}"
         out["status"][i] = int(status)
