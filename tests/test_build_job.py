@@ -12,14 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jobs.assemble import channel_errors
-from jobs.build_library import EXIT_INVALID, EXIT_OK, EXIT_SPEC, build, main
-from jobs.grid import GridSpecError, load_spec
+from jobs.assemble import check_fresh_points
+from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY, EXIT_OK, EXIT_SPEC, build, main
+from jobs.grid import GridSpecError, load_spec, parse_spec
 from jobs.shards import plan_grid, plan_heldout, snake_order
-from jobs.solve import samples_of
-from trajlib import SampledBackend, SolveStatus, Trajectory, solve_stance
-from trajlib.library import data_digests, read_library, validate_library
-from trajlib.lookup import StanceLookup, UnconvergedCellError
+from trajlib import SolveStatus
+from trajlib.library import (
+    METHOD_CODES,
+    SEED_CODES,
+    data_digests,
+    read_library,
+    validate_library,
+)
+from trajlib.lookup import InfeasibleCellError, StanceLookup, UnconvergedCellError
 
 DATA = Path(__file__).parent / "data"
 TINY = DATA / "tiny.toml"
@@ -27,6 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 # A few more points than `tiny`, so that a run lasts long enough to be killed mid-way.
 KILL_OVERRIDES = ["axes.gamma.count=5", "axes.dx.values=[0.35, 0.4, 0.45]", "library.shard_size=2"]
 FRESH_POINTS = 30  # fresh random points for the coverage check
+FRESH_SEED = 12345
+TIGHT_FRICTION = 0.5  # params.mu at which some tiny-grid entries slip (margins 0.22..0.74 at 0.8)
 COVERAGE_REQUIRED = 0.95
 POLL_INTERVAL = 0.005  # s
 
@@ -61,10 +68,24 @@ def test_serial_build_records(reference):
     r = reference.records
     assert reference.converged.all()
     assert np.all(r["max_residual"] < 1e-6)
-    # One cold start per shard of 3 (snake order), every other point warm-started from
-    # its predecessor in the shard.
-    cold = r["warm_from"] == -1
-    assert cold.sum() == 4
+    spec = load_spec(TINY)
+    warm = r["seed"] == SEED_CODES["warm"]
+    # warm_from names a neighbour exactly when the warm start itself produced the entry.
+    np.testing.assert_array_equal(r["warm_from"] >= 0, warm)
+    assert np.all(r["method"] == METHOD_CODES["collocation"])
+    for task in plan_grid(spec):
+        first, *rest = task.ids
+        # The first point of each shard has no predecessor: the exact closed-form seed.
+        assert r["seed"].flat[first] == SEED_CODES["exact"] and r["warm_from"].flat[first] == -1
+        for prev, pid in zip(task.ids[:-1], rest, strict=True):
+            if warm.flat[pid]:
+                # Warm from the previous point in the shard (all converge), a grid neighbour.
+                assert r["warm_from"].flat[pid] == prev
+                step = np.subtract(
+                    np.unravel_index(pid, spec.shape), np.unravel_index(prev, spec.shape)
+                )
+                assert np.abs(step).sum() == 1
+    assert warm.sum() >= 6  # continuation does its job on most of the 8 non-first points
     assert reference.heldout is not None and np.all(reference.heldout.status == 0)
     assert np.all(np.isfinite(reference.heldout.cell_error))
 
@@ -140,7 +161,7 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
 
     resumed = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=180)
     assert resumed.returncode == EXIT_OK, resumed.stderr
-    assert f"{done} shards resumed" in resumed.stdout or "shards resumed" in resumed.stdout
+    assert f"{done} shards resumed" in resumed.stdout
     lib = read_library(out)
     assert data_digests(lib) == data_digests(reference)
     assert not parts.exists()
@@ -148,7 +169,7 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
     assert lib.converged.sum() == np.prod(spec.shape)
 
 
-def test_resume_skips_finished_shards(tmp_path):
+def test_resume_skips_finished_shards(reference, tmp_path):
     spec = load_spec(TINY)
     out = tmp_path / "lib.h5"
     first = build(spec, out, workers=1, keep_parts=True)
@@ -158,7 +179,8 @@ def test_resume_skips_finished_shards(tmp_path):
         plan_heldout(spec)
     )
     assert build(spec, out, workers=1).up_to_date
-    assert data_digests(read_library(out)) == data_digests(read_library(out))
+    # Assembled entirely from the first run's shard files, it equals an independent build.
+    assert data_digests(read_library(out)) == data_digests(reference)
 
 
 def test_solve_that_raises_is_a_recorded_failure(tmp_path):
@@ -177,7 +199,7 @@ def test_solve_that_raises_is_a_recorded_failure(tmp_path):
             "axes.dl.values=[-2.5, -2.4, 0.5]",
         ]
     )
-    assert code == EXIT_OK
+    assert code == EXIT_INVALID  # published, but only 8 of 12 entries converged
     lib = read_library(out)
     status, msg = lib.records["status"], lib.records["message"]
     assert np.all(status[:, :, 2] == SolveStatus.ERROR)
@@ -207,7 +229,7 @@ def test_solve_past_its_time_limit_is_a_recorded_failure(tmp_path):
             "solver.time_limit=1e-6",
         ]
     )
-    assert code == EXIT_OK
+    assert code == EXIT_INVALID
     lib = read_library(out)
     assert np.all(lib.records["status"] == SolveStatus.TIMEOUT)
     assert all(b"time limit" in m for m in lib.records["message"].ravel())
@@ -216,33 +238,13 @@ def test_solve_past_its_time_limit_is_a_recorded_failure(tmp_path):
 
 
 def test_heldout_estimate_covers_fresh_random_points(reference):
-    spec = load_spec(TINY)
-    look = StanceLookup(reference)
-    rng = np.random.default_rng(12345)
-    lo = np.array([a.values[0] for a in reference.axes])
-    hi = np.array([a.values[-1] for a in reference.axes])
-    covered = tested = 0
-    ratios = []
-    s = reference.s
-    for x in lo + (hi - lo) * rng.random((FRESH_POINTS, lo.size)):
-        problem = spec.problem(x)
-        sol = solve_stance(problem, spec.solver)
-        assert sol.success, sol.message
-        flat, psi = samples_of(sol.trajectory, s, problem.dpsi0)
-        direct = Trajectory(
-            SampledBackend(s, flat[:, :3], psi), sol.duration, spec.params, "stance"
-        )
-        err = channel_errors(look.trajectories(x)[0], direct, s)
-        est = np.array(list(look.error_estimate(x)[0].values()))
-        ratios.append(np.max(err / est))
-        covered += bool(np.all(err <= est))
-        tested += 1
-    assert tested == FRESH_POINTS
-    assert covered / tested >= COVERAGE_REQUIRED, (
-        f"covered {covered}/{tested}, ratios {np.round(ratios, 2)}"
+    chk = check_fresh_points(parse_spec(reference.grid_spec), reference, FRESH_POINTS, FRESH_SEED)
+    assert chk.tested == FRESH_POINTS and chk.skipped == 0
+    assert chk.covered / chk.tested >= COVERAGE_REQUIRED, (
+        f"covered {chk.covered}/{chk.tested}, ratios {np.round(chk.ratios, 2)}"
     )
     # The estimate is not vacuous: the errors are within a factor ~10 of it.
-    assert np.median(ratios) > 0.05
+    assert np.median(chk.ratios) > 0.05
 
 
 def test_validate_command_and_spec_errors(reference, tmp_path):
@@ -251,7 +253,9 @@ def test_validate_command_and_spec_errors(reference, tmp_path):
 
     write_library(good, reference)
     assert main(["validate", str(good)]) == EXIT_OK
-    assert main(["validate", str(tmp_path / "missing.h5")]) == EXIT_INVALID
+    assert main(["validate", str(tmp_path / "missing.h5")]) == EXIT_LIBRARY
+    (tmp_path / "text.h5").write_text("not a library\n")
+    assert main(["validate", str(tmp_path / "text.h5")]) == EXIT_LIBRARY
     assert (
         main(["build", str(TINY), "--out", str(tmp_path / "x.h5"), "--set", "cost.rho_uu=1"])
         == EXIT_SPEC
@@ -267,3 +271,67 @@ def test_validate_command_and_spec_errors(reference, tmp_path):
     with pytest.raises(GridSpecError, match="rho_t"):
         load_spec(TINY, ["cost.rho_u=0", "cost.rho_t=0"])
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_build_that_converges_nothing_exits_invalid(tmp_path, capsys):
+    # γ = 1.6 rad is beyond the leg's reach of a valid stance: no entry converges.
+    out = tmp_path / "none.h5"
+    args = ["build", str(TINY), "--out", str(out), "-j", "1", "--no-progress"]
+    code = main([*args, "--set", "axes.gamma.values=[1.6, 1.7]"])
+    err = capsys.readouterr().err
+    assert code == EXIT_INVALID
+    assert "only 0 of 8 entries converged" in err and "fails validation" in err
+    assert out.exists()  # published for inspection, but not passed
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("axes.gamma.start=abc", "axes.gamma.start"),
+        ("axes.gamma.stop=true", "axes.gamma.stop"),
+        ("axes.gamma.count=-1", "axes.gamma.count"),
+        ("axes.gamma.count=2.5", "axes.gamma.count"),
+        ("solver.max_nodes=abc", "solver.max_nodes"),
+        ("params.m=abc", "params.m"),
+        ("heldout.seed=-1", "heldout.seed"),
+        ("heldout.midpoints=abc", "heldout.midpoints"),
+        ("heldout.random_points=6.9", "heldout.random_points"),
+        ("heldout.safety_factor=0.5", "heldout.safety_factor"),
+        ("constants.gait_apex=abc", "constants.gait_apex"),
+    ],
+)
+def test_bad_cli_input_is_a_one_line_spec_error(tmp_path, capsys, override, field):
+    out = tmp_path / "x.h5"
+    code = main(["build", str(TINY), "--out", str(out), "--no-progress", "--set", override])
+    err = capsys.readouterr().err
+    assert code == EXIT_SPEC
+    assert f"`{field}`" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_lookup_flags_and_refuses_infeasible_cells(reference, tmp_path):
+    # Friction does not enter the stance dynamics, only its feasibility check: the same
+    # trajectories, some of which now need more friction than the ground offers.
+    out = tmp_path / "slippery.h5"
+    build(load_spec(TINY, [f"params.mu={TIGHT_FRICTION}"]), out, workers=1)
+    lib = read_library(out)
+    assert lib.converged.all()
+    infeasible = np.argwhere(lib.records["feasible"] == 0)
+    assert infeasible.size, "expected some entries to fail the friction margin"
+    corner = tuple(int(i) for i in infeasible[0])
+    cell = tuple(min(i, n - 2) for i, n in zip(corner, lib.shape, strict=True))
+    centre = {
+        a.name: float(a.values[c : c + 2].mean()) for a, c in zip(lib.axes, cell, strict=True)
+    }
+    r = StanceLookup(lib).query(centre)
+    assert r.cell == cell and r.feasible is False
+    assert r.margins["friction"] == pytest.approx(
+        lib.records["margin_friction"][tuple(slice(c, c + 2) for c in cell)].min()
+    )
+    assert r.margins["friction"] < 0 and r.margins["normal_force"] > 0
+    with pytest.raises(InfeasibleCellError, match="friction"):
+        StanceLookup(lib, require_feasible=True).query(centre)
+    # The well-gripped tiny library: every cell feasible, and require_feasible answers.
+    ok = StanceLookup(reference, require_feasible=True).query(centre)
+    assert ok.feasible is True and min(ok.margins.values()) >= 0

@@ -1,4 +1,4 @@
-"""The stance-library file format: committed schema-1.0.0 file, round trip, corruption, lookup."""
+"""The library file format: committed 1.0.0 and 1.1.0 files, round trip, corruption, lookup."""
 
 from __future__ import annotations
 
@@ -14,21 +14,36 @@ import pytest
 
 from trajlib.library import (
     ERROR_CHANNELS,
+    MARGIN_NAMES,
+    METHOD_CODES,
     SCHEMA_NAME,
+    SCHEMA_VERSION,
+    SEED_CODES,
     IncompleteLibraryError,
     LibraryCorruptError,
     LibraryFormatError,
+    LibraryUnreadableError,
     SchemaVersionError,
     data_digests,
     read_library,
     validate_library,
     write_library,
 )
-from trajlib.lookup import OutsideGridError, StanceLookup, UnconvergedCellError
+from trajlib.lookup import (
+    InfeasibleCellError,
+    OutsideGridError,
+    StanceLookup,
+    UnconvergedCellError,
+)
 
 DATA = Path(__file__).parent / "data"
-COMMITTED = DATA / "stance-library-1.0.0.h5"
+# One committed library per schema version; the newest is the one damaged below. Rebuild
+# with: python -m jobs.build_library build tests/data/tiny.toml -j 1 --no-progress \
+#       --out tests/data/stance-library-<version>.h5
+COMMITTED_VERSIONS = ("1.0.0", "1.1.0")
+COMMITTED = DATA / f"stance-library-{SCHEMA_VERSION}.h5"
 REPO = Path(__file__).resolve().parents[1]
+EXIT_INVALID, EXIT_LIBRARY = 1, 4  # hopper-library validate: fails checks; cannot be read
 
 
 @pytest.fixture(scope="module")
@@ -49,9 +64,18 @@ def _validate_cli(path: Path) -> subprocess.CompletedProcess:
 # --- the committed library (backward compatibility) -------------------------------------
 
 
-def test_committed_library_reads_and_validates(lib):
+def test_every_schema_version_has_a_committed_library():
+    assert SCHEMA_VERSION in COMMITTED_VERSIONS
+    for v in COMMITTED_VERSIONS:
+        assert (DATA / f"stance-library-{v}.h5").stat().st_size < 200_000
+
+
+@pytest.mark.parametrize("version", COMMITTED_VERSIONS)
+def test_committed_library_reads_and_validates(version):
+    path = DATA / f"stance-library-{version}.h5"
+    lib = read_library(path)
     assert lib.attrs["schema"] == SCHEMA_NAME
-    assert lib.attrs["schema_version"].split(".")[0] == "1"
+    assert lib.attrs["schema_version"] == version
     assert lib.shape == (3, 2, 2)
     assert lib.axis_names == ("gamma", "dx", "dl")
     assert [a.units for a in lib.axes] == ["rad", "m/s", "m/s"]
@@ -66,9 +90,26 @@ def test_committed_library_reads_and_validates(lib):
     np.testing.assert_allclose(lib.flat[..., 1, 0, 0], np.broadcast_to(gamma, lib.shape), atol=1e-9)
     # ψ relative to touchdown starts at 0.
     np.testing.assert_allclose(lib.psi[..., 0, 0], 0.0, atol=1e-12)
-    rep = validate_library(COMMITTED)
+    if version == "1.0.0":
+        # Written before the seed and method records: read as 0, unknown.
+        assert np.all(lib.records["seed"] == 0) and np.all(lib.records["method"] == 0)
+    else:
+        seeds = set(np.unique(lib.records["seed"]).tolist())
+        assert seeds <= {SEED_CODES["warm"], SEED_CODES["exact"]} and SEED_CODES["warm"] in seeds
+        np.testing.assert_array_equal(
+            lib.records["warm_from"] >= 0, lib.records["seed"] == SEED_CODES["warm"]
+        )
+        assert np.all(lib.records["method"] == METHOD_CODES["collocation"])
+    rep = validate_library(path)
     assert rep.ok, rep.problems
-    assert _validate_cli(COMMITTED).returncode == 0
+    assert _validate_cli(path).returncode == 0
+
+
+def test_old_version_round_trips_as_the_current_one(tmp_path):
+    old = read_library(DATA / "stance-library-1.0.0.h5")
+    again = read_library(write_library(tmp_path / "upgraded.h5", old))
+    assert again.attrs["schema_version"] == SCHEMA_VERSION
+    assert data_digests(again) == data_digests(old)
 
 
 def test_lookup_reproduces_grid_nodes_exactly(lib):
@@ -131,6 +172,28 @@ def test_lookup_refuses_outside_grid_and_unconverged_cells(lib):
     assert look.query({"gamma": 0.10, "dx": 0.4, "dl": -2.45}).trajectory.duration > 0
 
 
+def test_lookup_reports_feasibility_of_the_cell(lib):
+    look = StanceLookup(lib, require_feasible=True)
+    point = {"gamma": 0.08, "dx": 0.4, "dl": -2.45}
+    r = look.query(point)
+    assert r.feasible is True and set(r.margins) == set(MARGIN_NAMES)
+    corners = tuple(slice(0, 2) for _ in lib.shape)
+    for m in MARGIN_NAMES:
+        assert r.margins[m] == lib.records[f"margin_{m}"][corners].min() >= 0
+    # One corner marked infeasible (as a failed friction check would): flagged, or refused.
+    feasible = lib.records["feasible"].copy()
+    margin = lib.records["margin_friction"].copy()
+    feasible[1, 1, 0], margin[1, 1, 0] = 0, -0.05
+    bad = replace(lib, records={**lib.records, "feasible": feasible, "margin_friction": margin})
+    r = StanceLookup(bad).query(point)
+    assert r.feasible is False and r.margins["friction"] == -0.05
+    assert StanceLookup(bad).query({**point, "gamma": 0.10}).feasible is False
+    with pytest.raises(InfeasibleCellError, match=r"cell \(0, 0, 0\).*friction"):
+        StanceLookup(bad, require_feasible=True).query(point)
+    flags, margins = StanceLookup(bad).feasibility([[0.08, 0.4, -2.45]])
+    assert flags.tolist() == [False] and margins["friction"].tolist() == [-0.05]
+
+
 def test_error_estimate_per_cell(lib):
     look = StanceLookup(lib)
     est = look.query({"gamma": 0.08, "dx": 0.4, "dl": -2.45}).error_estimate
@@ -165,19 +228,29 @@ def test_writer_refuses_data_at_failed_entries(lib, tmp_path):
 # --- damaged files ---------------------------------------------------------------------------
 
 
-def _expect_rejected(path: Path, exc_type, match: str):
+def _expect_rejected(path: Path, exc_type, match: str, code: int = EXIT_INVALID):
+    """read_library raises ``exc_type``; validate exits ``code`` and names the error."""
     with pytest.raises(exc_type, match=match):
         read_library(path)
+    rep = validate_library(path)
+    assert not rep.ok and rep.readable == (code != EXIT_LIBRARY)
     proc = _validate_cli(path)
-    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert proc.returncode == code, proc.stdout + proc.stderr
     assert exc_type.__name__ in proc.stderr
 
 
-def test_truncated_file_is_rejected(tmp_path):
+def test_truncated_file_is_unreadable(tmp_path):
     path = tmp_path / "truncated.h5"
     data = COMMITTED.read_bytes()
     path.write_bytes(data[: len(data) * 2 // 3])
-    _expect_rejected(path, LibraryCorruptError, "truncated|damaged|readable")
+    _expect_rejected(path, LibraryUnreadableError, "truncated", EXIT_LIBRARY)
+
+
+def test_missing_or_non_hdf5_file_is_unreadable(tmp_path):
+    text = tmp_path / "notes.h5"
+    text.write_text("not an HDF5 file\n")
+    _expect_rejected(text, LibraryUnreadableError, "not a readable HDF5", EXIT_LIBRARY)
+    _expect_rejected(tmp_path / "missing.h5", FileNotFoundError, "no library", EXIT_LIBRARY)
 
 
 def test_flipped_byte_in_data_is_rejected(tmp_path):
