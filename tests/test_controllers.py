@@ -10,6 +10,7 @@ from sim_runs import LONG_HOPS, NOISE_SEED, NOISY_HOPS, run
 
 import trajlib as tl
 from trajlib.controllers import BVPController, BVPControllerConfig, PDController
+from trajlib.controllers.pd import MAX_PLACEMENT_FRACTION
 from trajlib.metrics import jerk_stats, run_totals, tracking
 from trajlib.simulate import SimConfig, simulate
 
@@ -19,6 +20,8 @@ APEX_HEIGHT_BOUND = 1e-3  # m
 APEX_SPEED_BOUND = 1e-3  # m/s
 PSI_BOUND = 0.05  # rad, |ψ| over 50 hops
 MISMATCH_MIN = 1e-3  # s, a mismatch counts when the timing differs by more than this
+PAPER_HOPS = 3
+PAPER_TOUCHDOWN_ANGLE_BOUND = 1e-4  # rad; measured 7.7e-6 (the PD's is ~1e-3)
 
 
 @pytest.mark.parametrize("name", ["pd", "bvp"])
@@ -72,10 +75,15 @@ def test_open_loop_bvp_hops():
     assert np.abs(tracking(rec)["touchdown_angle_error"]["values"]).max() < TOUCHDOWN_ANGLE_BOUND
 
 
-def test_paper_convention_runs():
+def test_paper_convention_hops_and_places_the_leg():
+    # The paper's BCs discard γ̇ at touchdown; the feedback absorbs it. Open loop, the same
+    # plan slips in the second hop with a 1.6 rad touchdown-angle error.
     cfg = BVPControllerConfig(convention="paper")
-    rec = simulate(BVPController(config=cfg), config=SimConfig(hops=3))
-    assert rec.hops >= 1  # the paper's BCs discard γ̇ at touchdown; feedback absorbs it
+    rec = simulate(BVPController(config=cfg), config=SimConfig(hops=PAPER_HOPS))
+    assert rec.failure is None and rec.hops == PAPER_HOPS
+    err = np.abs(tracking(rec)["touchdown_angle_error"]["values"])
+    assert err.size == PAPER_HOPS
+    assert err.max() < PAPER_TOUCHDOWN_ANGLE_BOUND
 
 
 @pytest.mark.parametrize(
@@ -124,3 +132,14 @@ def test_pd_controller_targets_raibert_angle():
     p = tl.HopperParams()
     x_f = float(tl.foot_placement(0.5, 0.4, p.stance_half_period, c.gains.k_dx))
     assert c.target_angle(0.5) == pytest.approx(np.arcsin(x_f / p.l0))
+
+
+def test_both_controllers_share_the_clipped_target_angle():
+    p = tl.HopperParams()
+    pd, bvp = PDController(), BVPController()
+    # far too fast: the foot target is clipped to MAX_PLACEMENT_FRACTION·l0
+    clipped = np.arcsin(MAX_PLACEMENT_FRACTION)
+    assert pd.target_angle(50.0) == pytest.approx(clipped)
+    assert bvp.target_angle(-50.0) == pytest.approx(-clipped)
+    x_f = float(tl.foot_placement(0.5, 0.4, bvp.T_s, bvp.cfg.k_dx))
+    assert bvp.target_angle(0.5) == pytest.approx(np.arcsin(x_f / p.l0))
