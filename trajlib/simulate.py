@@ -39,6 +39,7 @@ from .phases import (
 
 __all__ = [
     "DEFAULT_DT",
+    "HORIZON_PER_HOP",
     "FAILURE_REASONS",
     "FailureLimits",
     "SimConfig",
@@ -53,6 +54,9 @@ __all__ = [
 ]
 
 DEFAULT_DT = 1e-4  # s, the paper's time step
+# s per hop, the default hard stop of a run (t_max=None): four times a nominal hop of
+# ~0.75 s, so it never cuts a healthy run short
+HORIZON_PER_HOP = 3.0
 EVENT_XTOL = 1e-13  # s, absolute tolerance of the event time
 RECORD_SCHEMA_VERSION = 1
 FAILURE_REASONS = (
@@ -109,7 +113,7 @@ class SimConfig:
     hops : int
         The run ends at the apex after the ``hops``-th liftoff.
     t_max : float or None
-        Hard stop, s (default: 3 s per hop).
+        Hard stop, s (default: :data:`HORIZON_PER_HOP` per hop).
     limits : FailureLimits
     contact : ContactModel
     """
@@ -128,7 +132,8 @@ class SimConfig:
 
     @property
     def horizon(self) -> float:
-        return self.t_max if self.t_max is not None else 3.0 * self.hops
+        """Hard stop of the run, s."""
+        return self.t_max if self.t_max is not None else HORIZON_PER_HOP * self.hops
 
 
 @dataclass(frozen=True)
