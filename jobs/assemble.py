@@ -25,11 +25,9 @@ from trajlib import (
     TrajlibError,
     default_rho_t,
     empty_records,
+    entry_trajectory,
     solve_stance,
 )
-
-# Not yet re-exported by trajlib/__init__.py; switch to `from trajlib import ...` once it is.
-from trajlib.library import entry_trajectory
 
 from .grid import GridSpec
 from .shards import GRID, ShardTask, heldout_points

@@ -22,10 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trajlib import TrajlibError
-
-# Not yet re-exported by trajlib/__init__.py; switch to `from trajlib import ...` once it is.
-from trajlib.library import fsync_dir
+from trajlib import TrajlibError, fsync_dir
 
 from .grid import GridSpec
 

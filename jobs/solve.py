@@ -17,16 +17,17 @@ from trajlib import (
     FLAT_ORDERS,
     MARGIN_NAMES,
     MESSAGE_BYTES,
+    METHOD_CODES,
+    SEED_CODES,
     SolveStatus,
     Trajectory,
     empty_records,
+    entry_trajectory,
     feasibility,
     phase_inputs,
+    psi_drift,
     solve_stance,
 )
-
-# Not yet re-exported by trajlib/__init__.py; switch to `from trajlib import ...` once it is.
-from trajlib.library import METHOD_CODES, SEED_CODES, entry_trajectory, psi_drift
 
 from .grid import GridSpec
 from .shards import ShardTask
