@@ -17,6 +17,7 @@ from trajlib.noise import NoiseModel
 from trajlib.phases import (
     PHASE_CODES,
     flight_derivative,
+    measure_stance,
     mechanical_energy,
     stance_derivative,
     stance_forces,
@@ -72,15 +73,27 @@ def test_derivatives_agree_with_core_dynamics(params):
 
 
 def test_ground_force_agrees_with_flatness(params):
-    x = _stance_x0(params)
-    x[0] = 0.4
-    u = (3.0, 0.2)
+    # stance_forces is the scalar fast path of flatness.ground_reaction (see phases.py)
+    rng = np.random.default_rng(1)
+    x = np.vstack([rng.uniform(0.3, 0.5, 7), rng.uniform(-0.4, 0.4, 7), rng.normal(size=(5, 7))])
+    u = rng.normal(scale=(5.0, 0.5), size=(7, 2)).T
     F, n, t = stance_forces(x, u, params)
     ddl, ddg = stance_derivative(x, u, params)[2:4]
-    Y = np.array([x[0], x[1], x[2], x[3], ddl, ddg])
-    n_ref, t_ref = tl.ground_reaction(Y, params)
-    assert n == pytest.approx(float(n_ref), rel=1e-12)
-    assert t == pytest.approx(float(t_ref), rel=1e-12)
+    n_ref, t_ref = tl.ground_reaction(np.vstack([x[:4], ddl, ddg]), params)
+    np.testing.assert_allclose(n, n_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(t, t_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(F, params.k * (params.l0 - x[0]) - params.c * x[2] + u[0])
+    # and on Python floats, as the simulator calls it
+    xs, us = x[:, 0].tolist(), tuple(u[:, 0].tolist())
+    assert stance_forces(xs, us, params)[1] == pytest.approx(float(n_ref[0]), rel=1e-12)
+
+
+def test_measurement_is_the_core_polar_map(params):
+    x = [0.45, 0.2, -0.3, 1.1, 0.01, -0.2, 0.7]
+    m = measure_stance(x, params)
+    rx, ry, dx, dy = tl.polar_to_cartesian(*x[:4])
+    assert m == pytest.approx([x[6] + rx, ry, dx, dy, *x[:6]], abs=1e-15)
+    assert all(type(v) is float for v in m)
 
 
 def test_rk4_error_falls_16x_when_dt_halves(params):

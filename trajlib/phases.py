@@ -35,7 +35,6 @@ leg snaps to l0 (it is massless); γ, γ̇, ψ and ψ̇ are kept.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -100,6 +99,14 @@ class ContactModel:
 
 
 # --- dynamics ---------------------------------------------------------------------------
+# flight_derivative, stance_derivative and stance_forces are the scalar fast path of the
+# per-step RK4 loop; they restate trajlib.dynamics.flight_rhs / stance_rhs and
+# trajlib.flatness.ground_reaction, which build arrays and cost far more on Python floats
+# (measured per call: 37 vs 0.45 µs, 18 vs 2.9 µs, 6.1 vs 1.8 µs). With the core
+# functions in the loop a noise-free 10-hop PD run took 12.9 s of CPU instead of 2.6 s;
+# ground_reaction alone adds ~10 %. The stance ones share the core's passive_leg_force and
+# stance_accelerations; tests/test_simulate.py checks all three against the core
+# functions on random vectorised states.
 
 
 def flight_derivative(x, u, params: HopperParams):
@@ -269,20 +276,8 @@ def measure_flight(x, params: HopperParams) -> list:
 
 def measure_stance(x, params: HopperParams) -> list:
     """[x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇] from the stance state (scalar floats)."""
-    l, gam, dl, dgam = x[0], x[1], x[2], x[3]
-    s, c = math.sin(gam), math.cos(gam)
-    return [
-        x[6] - l * s,
-        l * c,
-        -dl * s - l * dgam * c,
-        dl * c - l * dgam * s,
-        l,
-        gam,
-        dl,
-        dgam,
-        x[4],
-        x[5],
-    ]
+    rx, ry, dx, dy = polar_to_cartesian(x[0], x[1], x[2], x[3])
+    return [x[6] + float(rx), float(ry), float(dx), float(dy), *x[:6]]
 
 
 # --- resets ---------------------------------------------------------------------------

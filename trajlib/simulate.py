@@ -25,6 +25,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .controllers.base import Controller, Observation
+from .dynamics import stance_rhs
 from .errors import ParameterError
 from .noise import NoiseModel, NoiseSource
 from .params import GaitTarget, HopperParams, check_positive
@@ -33,7 +34,6 @@ from .phases import (
     PHASE_CODES,
     ContactModel,
     phase_table,
-    stance_derivative,
     stance_forces,
 )
 
@@ -365,7 +365,7 @@ def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
     st = rec.phase >= PHASE_CODES["loading"]
     out = {"t": rec.t, "stance": st}
     with np.errstate(all="ignore"):  # flight rows are not stance states; masked below
-        sd = stance_derivative(S[:7], u, p)
+        sd = stance_rhs(S[:4], u, p)
         F, N, T = stance_forces(S[:7], u, p)
     l = np.where(st, S[0], p.l0)
     gam = np.where(st, S[1], S[4])
