@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -456,6 +457,11 @@ class BVPController(Controller):
             "flight_plans": stats(fl),
             "stance_failures": sum(
                 1 for s in self.solves if s["kind"] == "stance" and not s["success"]
+            ),
+            # how the solves started and which solver finished them, e.g. {"warm": 49, ...}
+            "stance_seeds": dict(Counter(s["seed"] for s in self.solves if s["kind"] == "stance")),
+            "stance_methods": dict(
+                Counter(s["method"] for s in self.solves if s["kind"] == "stance")
             ),
         }
 
