@@ -251,3 +251,15 @@ def test_failure_checked_in_a_step_with_a_marker(params):
     assert rec.events_of("apex")
     assert rec.failure["reason"] == "leg_angle"
     assert rec.failure["t"] == pytest.approx(COARSE_DT)
+
+
+def test_liftoff_test_is_armed_even_when_touchdown_starts_loaded(params):
+    # With a passive leg the damper pushes N ≈ c·|l̇| ≈ 2.5 N > N_on at the instant of
+    # touchdown, so the "loaded" marker has no upward crossing: it must fire on entry.
+    rec = simulate(PDController(params), params, SimConfig(hops=3))
+    kinds = [e["kind"] for e in rec.events]
+    assert rec.failure is None
+    assert kinds.count("touchdown") == kinds.count("loaded") >= 3
+    for i, k in enumerate(kinds):
+        if k == "touchdown":
+            assert kinds[i + 1] == "loaded"

@@ -119,6 +119,7 @@ from .placement import (
     apex_vertical_speed,
     flight_time,
     foot_placement,
+    target_angle,
     touchdown_angle,
 )
 from .quintic import quintic_coefficients, quintic_eval, quintic_jerk_cost
@@ -263,6 +264,7 @@ __all__ = [
     "StanceSolution",
     "summarize",
     "T_WINDOW",
+    "target_angle",
     "touchdown_angle",
     "TouchdownState",
     "tracking",

@@ -393,6 +393,28 @@ def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
 # --- the run --------------------------------------------------------------------------
 
 
+def _enter(phase, table, x, u, t, params, events, row, pad):
+    """Apply the markers of a phase just entered whose level is already passed.
+
+    A marker fires on a crossing, so one whose level is passed at the entry state would
+    never fire: e.g. at touchdown the damper alone (c·|l̇| ≈ 2.5 N at the defaults) can
+    already hold the normal force above N_on, and the liftoff test would never be armed.
+    """
+    for _ in table:  # a chain of markers is at most as long as the table
+        past = [
+            g
+            for g in phase.guards
+            if g.reset is None
+            and (g.enabled is None or g.enabled(x, u, params))
+            and g.value(x, u, params) > 0
+        ]
+        if not past:
+            break
+        events.append({"kind": past[0].name, "t": t, "row": row, "state": list(x) + pad})
+        phase = table[past[0].target]
+    return phase
+
+
 def _observe(phase, x, t, params, noise: NoiseSource) -> Observation:
     m = phase.measure(x, params)
     if not noise.silent:
@@ -496,6 +518,8 @@ def simulate(
         if not src.silent:
             e = src.process()
             cmd = (cmd[0] + e[0], cmd[1] + e[1])
+        if t == t_phase:
+            phase = _enter(phase, table, x, cmd, t, params, events, len(rows), pad)
         rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
         x_new = rk4_step(phase.derivative, x, cmd, dt, params)
         # Markers relabel the phase without splitting the step: after one, the new
