@@ -24,6 +24,7 @@ repeated on a finer polynomial, warm-started from the coarse one.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,7 +36,7 @@ from threadpoolctl import ThreadpoolController
 
 from .errors import SolveTimeout
 
-_DEBUG = False
+_log = logging.getLogger(__name__)
 __all__ = [
     "cgl_nodes",
     "cheb_diff_matrix",
@@ -237,8 +238,7 @@ def _solve(rhs, jac, bc_left, bc_right, guess, T, free_time, terminal, tol, dead
             status, message = (2 if "singular" in msg else 3), msg
             break
         res = _residual(Z, T, rhs, N)
-        if _DEBUG:
-            print(f"degree {N}: residual {res:.3e}, {it} Newton iterations")
+        _log.debug("degree %d: residual %.3e after %d Newton iterations", N, res, it)
         if res <= tol:
             status, message = 0, f"converged at degree {N}"
             break
