@@ -227,6 +227,12 @@ def _run(args, params: HopperParams, gait: GaitTarget, config: SimConfig, noise)
         result["jerk_ratio_flight_peak"] = (
             runs["pd"]["jerk"]["flight"]["peak"] / runs["bvp"]["jerk"]["flight"]["peak"]
         )
+        if "jerk_measured" in runs["pd"] and "jerk_measured" in runs["bvp"]:
+            # On the noisy reading of γ (the paper's likely metric) the noise dominates.
+            result["measured_jerk_ratio_stance_peak"] = (
+                runs["pd"]["jerk_measured"]["stance"]["peak"]
+                / runs["bvp"]["jerk_measured"]["stance"]["peak"]
+            )
     path = args.out / "metrics.json"
     path.write_text(json.dumps(result, indent=1, default=float))
     print(f"wrote {path}", file=sys.stderr)

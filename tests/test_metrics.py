@@ -16,6 +16,7 @@ from trajlib.metrics import (
     return_map_analysis,
     summarize,
 )
+from trajlib.noise import MEASURED_SIGNALS
 from trajlib.simulate import SimRecord
 
 DT = 1e-4
@@ -82,3 +83,22 @@ def test_bvp_return_map_eigenvalues_inside_unit_circle():
     assert res["residual"] < 1e-3
     assert np.all(np.abs(lam) < 1.0)
     assert res["fixed_point"][0] == pytest.approx(0.8, abs=1e-3)
+
+
+def test_jerk_of_the_measured_angle_is_noise_whatever_the_controller():
+    # The paper's PD jerk (~1e7) is the size a central-difference jerk of a *measured*
+    # angle takes: white noise σ gives an RMS of σ·√10/(2·dt³), for either controller.
+    p = tl.HopperParams()
+    noise = tl.NoiseModel().scaled(0.1)
+    sigma = noise.measurement_sigmas()[MEASURED_SIGNALS.index("gamma")]
+    dt = tl.DEFAULT_DT
+    expect_rms = sigma * np.sqrt(10) / (2 * dt**3)
+    stats = {}
+    for name, ctrl in (("pd", tl.PDController(p)), ("bvp", tl.BVPController(p))):
+        rec = tl.simulate(ctrl, p, tl.SimConfig(hops=2), noise=noise, seed=3)
+        assert rec.failure is None
+        stats[name] = tl.summarize(rec)["jerk_measured"]["stance"]
+        assert stats[name]["rms"] == pytest.approx(expect_rms, rel=0.1)
+        # On the true state the same run is at least 3 orders of magnitude smoother.
+        assert tl.summarize(rec)["jerk"]["stance"]["rms"] < 1e-3 * stats[name]["rms"]
+    assert stats["pd"]["peak"] == pytest.approx(stats["bvp"]["peak"], rel=0.2)

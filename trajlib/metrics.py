@@ -219,13 +219,18 @@ def summarize(
 ) -> dict:
     """All metrics of one run as a JSON-ready dict."""
     ch = rec.channels()
-    return {
+    out = {
         "totals": run_totals(rec),
         "jerk": jerk_stats(rec, ch),
         "jumps": phase_jumps(rec, ch),
         "effort": effort_stats(rec, ch),
         "tracking": tracking(rec, gait, settle),
     }
+    if rec.measured_gamma is not None:
+        # The same stencil on the controller's noisy reading of γ, for comparison with the
+        # paper's jerk figures (which are of that order whatever the controller).
+        out["jerk_measured"] = jerk_stats(rec, {"gamma": rec.measured_gamma})
+    return out
 
 
 # --- apex return map --------------------------------------------------------------------

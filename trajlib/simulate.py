@@ -270,6 +270,9 @@ class SimRecord:
         ``reason`` (one of :data:`FAILURE_REASONS`), ``t`` and ``phase``.
     meta : dict
         Parameters, configuration, noise, seed, controller summary, wall time.
+    measured_gamma : ndarray, shape (n,), optional
+        The leg angle as the controller read it (measurement noise included), rad; NaN on
+        the located event rows, which are never measured.
     """
 
     t: np.ndarray
@@ -279,6 +282,7 @@ class SimRecord:
     events: list
     failure: dict | None
     meta: dict
+    measured_gamma: np.ndarray | None = None
 
     @property
     def params(self) -> HopperParams:
@@ -311,6 +315,7 @@ class SimRecord:
             event_state=np.array([e["state"] for e in self.events]).reshape(-1, FLIGHT_DIM),
             failure=np.array(json.dumps(self.failure)),
             meta=np.array(json.dumps(self.meta)),
+            **({} if self.measured_gamma is None else {"measured_gamma": self.measured_gamma}),
             **ev,
         )
         return path
@@ -345,6 +350,7 @@ class SimRecord:
                 events,
                 json.loads(str(z["failure"])),
                 json.loads(str(z["meta"])),
+                z["measured_gamma"] if "measured_gamma" in z.files else None,
             )
 
 
@@ -504,6 +510,7 @@ def simulate(
     t = 0.0
     t_phase = 0.0
     rows: list = []
+    measured: list = []  # the controller's (noisy) reading of γ at each row
     events: list = []
     failure = None
     liftoffs = 0
@@ -521,6 +528,7 @@ def simulate(
         if t == t_phase:
             phase = _enter(phase, table, x, cmd, t, params, events, len(rows), pad)
         rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
+        measured.append(obs.gamma)
         x_new = rk4_step(phase.derivative, x, cmd, dt, params)
         # Markers relabel the phase without splitting the step: after one, the new
         # phase's guards are checked on the rest of the same step, from the marker.
@@ -548,6 +556,7 @@ def simulate(
             ev = {"kind": guard.name, "t": t + s, "row": len(rows), "state": list(x_e) + pad}
             t = t + s
             rows.append((t, phase.code, *x_e, *pad, cmd[0], cmd[1]))
+            measured.append(math.nan)  # the located event state is never measured
             ev["row"] = len(rows)
             x = list(guard.reset(x_e, params))
             phase = table[guard.target]
@@ -572,6 +581,7 @@ def simulate(
     obs = _observe(phase, x, t, params, src)
     cmd = controller.command(obs)
     rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
+    measured.append(obs.gamma)
     arr = np.array(rows, dtype=float)
     meta = {
         "params": params.to_dict(),
@@ -596,4 +606,5 @@ def simulate(
         events,
         failure,
         meta,
+        np.array(measured, dtype=float),
     )
