@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import json
 import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from trajlib import TrajlibError, fsync_dir
+from trajlib import TrajlibError, atomic_publish
 
 from .grid import GridSpec
 
@@ -156,17 +155,13 @@ def plan_heldout(spec: GridSpec) -> list[ShardTask]:
 
 
 def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
+    """Write through an open binary handle, published by :func:`trajlib.atomic_publish`."""
+
+    def to_file(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
             write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        fsync_dir(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+
+    atomic_publish(path, to_file)
 
 
 class ShardStore:

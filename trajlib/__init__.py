@@ -82,6 +82,7 @@ from .library import (
     SchemaVersionError,
     StanceLibrary,
     ValidationReport,
+    atomic_publish,
     data_digests,
     empty_records,
     entry_trajectory,
@@ -146,6 +147,7 @@ from .trajectory import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "atomic_publish",
     "actuator_force",
     "apex_map",
     "apex_state",

@@ -61,6 +61,7 @@ from .params import HopperParams
 from .trajectory import CHANNEL_UNITS, SampledBackend, Trajectory
 
 __all__ = [
+    "atomic_publish",
     "SCHEMA_NAME",
     "SCHEMA_VERSION",
     "DEFAULT_TIME_SAMPLES",
@@ -646,6 +647,38 @@ def fsync_dir(directory: str | os.PathLike) -> None:
         os.close(fd)
 
 
+def atomic_publish(path: str | os.PathLike, write) -> Path:
+    """Publish a file crash-safely: ``write(tmp)``, fsync, rename onto ``path``, fsync the dir.
+
+    ``path`` holds either its old content or the complete new one at every moment; a
+    failed or interrupted ``write`` leaves no temporary file behind (short of SIGKILL).
+    Used by the library writer and by the build job's shard store.
+
+    Parameters
+    ----------
+    path : path-like
+    write : callable
+        ``write(tmp: Path)`` creates and fills the temporary file (it may close it).
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
 def write_library(path: str | os.PathLike, lib: StanceLibrary) -> Path:
     """Write ``lib`` to ``path`` atomically (temporary file, fsync, rename).
 
@@ -667,11 +700,11 @@ def write_library(path: str | os.PathLike, lib: StanceLibrary) -> Path:
     """
     lib.check()
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     grid_ndim = len(lib.shape)
     data = _datasets(lib)
     manifest = {k: _digest(v) for k, v in data.items()}
-    try:
+
+    def write(tmp: Path) -> None:
         with h5py.File(tmp, "w", libver=HDF5_LIBVER) as f:
             f.attrs["schema"] = SCHEMA_NAME
             f.attrs["schema_version"] = SCHEMA_VERSION
@@ -739,14 +772,8 @@ def write_library(path: str | os.PathLike, lib: StanceLibrary) -> Path:
             f.attrs["manifest"] = _json({**manifest, ATTRS_KEY: _attrs_digest(f)})
             f.attrs["complete"] = np.int8(1)
             f.flush()
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        fsync_dir(path.parent)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+
+    return atomic_publish(path, write)
 
 
 # --- reader ---------------------------------------------------------------------------------
