@@ -24,8 +24,10 @@ from trajlib.library import (
     LibraryFormatError,
     LibraryUnreadableError,
     SchemaVersionError,
+    atomic_publish,
     data_digests,
     read_library,
+    remove_stale_temporaries,
     validate_library,
     write_library,
 )
@@ -302,3 +304,46 @@ def test_checksum_manifest_catches_rewritten_data(tmp_path):
     with h5py.File(path, "a") as f:
         f["entries/duration"][0, 0, 0] += 1e-9
     _expect_rejected(path, LibraryCorruptError, "SHA-256 of `/entries/duration`")
+
+
+_SLOW_PUBLISHER = """
+import sys, time
+from pathlib import Path
+from trajlib.library import atomic_publish
+
+def write(tmp):
+    tmp.write_bytes(b"partial")
+    print(tmp, flush=True)
+    time.sleep(60)
+
+atomic_publish(Path(sys.argv[1]), write)
+"""
+
+
+def test_temporary_of_a_killed_publisher_is_swept_by_the_next(tmp_path):
+    target = tmp_path / "lib.h5"
+    target.write_bytes(b"old")
+    # a live publisher, mid-write: its temporary must survive the sweep
+    live = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_PUBLISHER, str(target)], stdout=subprocess.PIPE, text=True
+    )
+    dead = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_PUBLISHER, str(target)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        live_tmp = Path(live.stdout.readline().strip())
+        dead_tmp = Path(dead.stdout.readline().strip())
+        dead.kill()  # SIGKILL: no cleanup handler runs
+        dead.wait()
+        assert dead_tmp.exists() and live_tmp.exists()
+        assert target.read_bytes() == b"old"
+
+        atomic_publish(target, lambda tmp: tmp.write_bytes(b"new"))
+        assert target.read_bytes() == b"new"
+        assert not dead_tmp.exists()
+        assert live_tmp.exists()
+    finally:
+        live.kill()
+        live.wait()
+    assert remove_stale_temporaries(target) == [live_tmp]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.h5"]

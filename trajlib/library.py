@@ -42,8 +42,10 @@ Exceptions::
 from __future__ import annotations
 
 import datetime as _dt
+import glob
 import hashlib
 import json
+import logging
 import math
 import os
 import platform
@@ -60,8 +62,11 @@ from .errors import TrajlibError
 from .params import HopperParams
 from .trajectory import CHANNEL_UNITS, SampledBackend, Trajectory
 
+log = logging.getLogger(__name__)
+
 __all__ = [
     "atomic_publish",
+    "remove_stale_temporaries",
     "SCHEMA_NAME",
     "SCHEMA_VERSION",
     "DEFAULT_TIME_SAMPLES",
@@ -647,11 +652,57 @@ def fsync_dir(directory: str | os.PathLike) -> None:
         os.close(fd)
 
 
+_TMP_MARK = ".tmp-"  # temporaries are ".<name>.tmp-<pid>-<random>" beside the target
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this machine."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete temporaries of ``path`` left by publishers that were killed (SIGKILL, power).
+
+    A temporary is stale when the process id in its name no longer exists; a live
+    publisher's temporary is never touched, so concurrent jobs on one machine are safe.
+    Temporaries written from another machine on a shared filesystem would look stale if
+    their process id is unused here; do not publish one path from two machines at once.
+
+    Parameters
+    ----------
+    path : path-like
+        The published file whose temporaries to sweep.
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    path = Path(path)
+    removed = []
+    prefix = f".{path.name}{_TMP_MARK}"
+    for tmp in path.parent.glob(f"{glob.escape(prefix)}*"):
+        pid = tmp.name[len(prefix) :].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    if removed:
+        log.info("removed %d stale temporary file(s) of %s", len(removed), path)
+    return removed
+
+
 def atomic_publish(path: str | os.PathLike, write) -> Path:
     """Publish a file crash-safely: ``write(tmp)``, fsync, rename onto ``path``, fsync the dir.
 
     ``path`` holds either its old content or the complete new one at every moment; a
-    failed or interrupted ``write`` leaves no temporary file behind (short of SIGKILL).
+    failed or interrupted ``write`` leaves no temporary file behind, and one left by a
+    killed publisher is removed by the next publish (:func:`remove_stale_temporaries`).
     Used by the library writer and by the build job's shard store.
 
     Parameters
@@ -666,7 +717,8 @@ def atomic_publish(path: str | os.PathLike, write) -> Path:
         ``path``.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    remove_stale_temporaries(path)
+    tmp = path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
         write(tmp)
         with open(tmp, "rb+") as fh:
