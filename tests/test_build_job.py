@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -335,3 +336,43 @@ def test_lookup_flags_and_refuses_infeasible_cells(reference, tmp_path):
     # The well-gripped tiny library: every cell feasible, and require_feasible answers.
     ok = StanceLookup(reference, require_feasible=True).query(centre)
     assert ok.feasible is True and min(ok.margins.values()) >= 0
+
+
+def test_fixed_time_axis_and_attitude_targets_reach_the_library(tmp_path):
+    """A `T` axis gives fixed-time entries; `problem.attitude` solves the 16-ODE problem.
+
+    Every entry must last exactly its axis value, end at the attitude target, and match a
+    fresh solve of the same problem.
+    """
+    from jobs.solve import samples_of
+    from trajlib import solve_stance
+
+    raw = tomllib.loads(TINY.read_text())
+    raw["problem"]["attitude"] = True
+    raw["axes"] = {
+        "gamma": {"units": "rad", "values": [0.08, 0.095]},
+        "T": {"units": "s", "values": [0.24, 0.27]},
+    }
+    raw["constants"].update(dx=0.4, dl=-2.45, psi_T=0.005)
+    raw["heldout"].update(midpoints=False, random_points=0)
+    spec = parse_spec(raw)
+    out = tmp_path / "fixed.h5"
+    build(spec, out, workers=1)
+    lib = read_library(out)
+    assert lib.converged.all()
+    assert np.all(lib.records["method"] == METHOD_CODES["solve_bvp"])  # the 16-ODE path
+    t_axis = [a for a in lib.axes if a.name == "T"][0]
+    k = [a.name for a in lib.axes].index("T")
+    np.testing.assert_allclose(
+        lib.duration, np.take(t_axis.values, np.indices(lib.duration.shape)[k]), rtol=0, atol=1e-12
+    )
+    # /entries/psi row 0 is ψ − ψ0 − ψ̇0·T·s: at s = 1 it is the target (ψ̇0 = 0 here)
+    np.testing.assert_allclose(lib.psi[..., 0, -1], 0.005, atol=1e-6)
+    idx = (1,) * lib.duration.ndim
+    point = np.array([a.values[i] for a, i in zip(lib.axes, idx, strict=True)])
+    problem = spec.problem(point)
+    fresh = solve_stance(problem, spec.solver)
+    assert fresh.success
+    flat, psi = samples_of(fresh.trajectory, lib.s, problem.dpsi0)
+    np.testing.assert_allclose(lib.flat[idx], flat, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(lib.psi[idx], psi, rtol=1e-6, atol=1e-8)
