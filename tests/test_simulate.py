@@ -263,3 +263,61 @@ def test_liftoff_test_is_armed_even_when_touchdown_starts_loaded(params):
     for i, k in enumerate(kinds):
         if k == "touchdown":
             assert kinds[i + 1] == "loaded"
+
+
+class ForceSteps(Controller):
+    """Stance inputs that move the normal force past its levels *between* steps only.
+
+    For ``free_time`` after touchdown the actuator cancels the spring and damper (N = 0);
+    then the leg is passive, so N jumps above N_on at one step boundary. Once the leg
+    extends past ``release`` it pulls by ``pull`` more than the passive force, so N jumps
+    below N_off (and below 0) at another.
+    """
+
+    name = "force-steps"
+    free_time, release, pull = 5e-3, 0.45, 1.0  # s, m, N
+
+    def __init__(self, params):
+        self.p, self.t_td = params, None
+
+    def on_touchdown(self, obs):
+        self.t_td = obs.t
+        return {}
+
+    def on_liftoff(self, obs):
+        return {}
+
+    def passive(self, obs):
+        return self.p.k * (self.p.l0 - obs.l) - self.p.c * obs.dl
+
+    def command(self, obs):
+        if not obs.stance:
+            return 0.0, 0.0
+        if obs.t - self.t_td < self.free_time:
+            return -self.passive(obs), 0.0
+        if obs.dl > 0 and obs.l > self.release:
+            return -self.passive(obs) - self.pull, 0.0
+        return 0.0, 0.0
+
+
+def test_input_jumps_across_the_normal_force_levels_fire_their_events(params):
+    # Neither level is crossed inside a step (the input is held over each step), so a
+    # crossing test alone misses both: no "loaded" marker, and the leg would pull on the
+    # ground (N < 0) until l = l0.
+    dt = SimConfig().dt
+    initial = apex_state(0.8, 0.0, 0.0)
+    rec = simulate(ForceSteps(params), params, SimConfig(hops=1), initial=initial)
+    assert rec.failure is None
+    ev = {e["kind"]: e for e in rec.events if e["kind"] != "start"}
+    td, loaded, lo = ev["touchdown"], ev["loaded"], ev["liftoff"]
+    # each at a step boundary: the first at or after the free time (float rounding of
+    # obs.t may give one more step), and the first past the release length, short of l0
+    k_loaded = (loaded["t"] - td["t"]) / dt
+    k_lo = (lo["t"] - td["t"]) / dt
+    n_free = ForceSteps.free_time / dt
+    assert abs(k_loaded - round(k_loaded)) < 1e-6 and n_free <= round(k_loaded) <= n_free + 1
+    assert abs(k_lo - round(k_lo)) < 1e-6
+    assert ForceSteps.release < lo["state"][0] < ForceSteps.release + 0.01
+    ch = rec.channels()
+    stance = ch["stance"].astype(bool) & (ch["t"] < lo["t"])
+    assert ch["grf_n"][stance].min() >= -1e-9  # never pulled on the ground

@@ -24,7 +24,10 @@ phase         contact  guards (→ next phase)
 ============  =======  ===========================================================
 
 A *marker* guard changes only the phase label: the dynamics on both sides are the same, so
-the step is not split. The normal force is about 0 at the instant of touchdown, so the
+the step is not split. The normal-force guards are *input-driven*: the force jumps with the
+held input at each step boundary, so they also fire when already past their level at the
+start of a step (a crossing test alone missed the "loaded" marker under noise, and the
+liftoff test was then never armed). The normal force is about 0 at the instant of touchdown, so the
 liftoff test on it is armed only after it has exceeded N_on ("loading" → "loaded").
 
 Resets: at touchdown l = l0, (l̇, γ̇) follow from the CoM velocity (the leg's own angular
@@ -224,6 +227,11 @@ class Guard:
         The crossing level in ``fn``'s unit (``fn − level`` is root-found).
     enabled : callable or None
         ``enabled(x, u, params) -> bool``, checked at the crossing (e.g. leg extending).
+    input_driven : bool
+        ``fn`` depends on the input u (the normal force does, through F_act and τ). The
+        input is held over each step and changes between steps, so such a value can jump
+        past its level at a step boundary with no crossing inside any step; the simulator
+        therefore also fires it when it is already past at the start of a step.
     """
 
     name: str
@@ -233,6 +241,7 @@ class Guard:
     reset: Callable | None = None
     level: float = 0.0
     enabled: Callable | None = None
+    input_driven: bool = False
 
     def value(self, x, u, params: HopperParams) -> float:
         """Signed event value ``direction·(fn − level)``: the event is its rise through 0."""
@@ -323,7 +332,17 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
             "loading",
             "stance",
             stance_derivative,
-            (Guard("loaded", _normal_force, +1, "loaded", level=contact.normal_on * mg), full_leg),
+            (
+                Guard(
+                    "loaded",
+                    _normal_force,
+                    +1,
+                    "loaded",
+                    level=contact.normal_on * mg,
+                    input_driven=True,
+                ),
+                full_leg,
+            ),
             measure_stance,
         ),
         "loaded": Phase(
@@ -339,6 +358,7 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
                     liftoff_reset,
                     level=contact.normal_off * mg,
                     enabled=_extending,
+                    input_driven=True,
                 ),
                 full_leg,
             ),

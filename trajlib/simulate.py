@@ -399,20 +399,26 @@ def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
 # --- the run --------------------------------------------------------------------------
 
 
-def _enter(phase, table, x, u, t, params, events, row, pad):
-    """Apply the markers of a phase just entered whose level is already passed.
+def _past(guard, x, u, params) -> bool:
+    """Whether ``guard`` is past its level at (x, u) and enabled there."""
+    return guard.value(x, u, params) > 0 and (guard.enabled is None or guard.enabled(x, u, params))
+
+
+def _enter(phase, table, x, u, t, params, events, row, pad, entering: bool):
+    """Apply the markers whose level is already passed at the start of a step.
 
     A marker fires on a crossing, so one whose level is passed at the entry state would
     never fire: e.g. at touchdown the damper alone (c·|l̇| ≈ 2.5 N at the defaults) can
     already hold the normal force above N_on, and the liftoff test would never be armed.
+    So every marker is checked on ``entering`` a phase, and the input-driven ones
+    (:class:`trajlib.phases.Guard`) at every step, since a new input can carry them past
+    their level between steps.
     """
     for _ in table:  # a chain of markers is at most as long as the table
         past = [
             g
             for g in phase.guards
-            if g.reset is None
-            and (g.enabled is None or g.enabled(x, u, params))
-            and g.value(x, u, params) > 0
+            if g.reset is None and (entering or g.input_driven) and _past(g, x, u, params)
         ]
         if not past:
             break
@@ -525,15 +531,23 @@ def simulate(
         if not src.silent:
             e = src.process()
             cmd = (cmd[0] + e[0], cmd[1] + e[1])
-        if t == t_phase:
-            phase = _enter(phase, table, x, cmd, t, params, events, len(rows), pad)
+        phase = _enter(phase, table, x, cmd, t, params, events, len(rows), pad, t == t_phase)
         rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
         measured.append(obs.gamma)
         x_new = rk4_step(phase.derivative, x, cmd, dt, params)
+        # An input-driven contact change already past at the step's start happens now.
+        hit = next(
+            (
+                (0.0, x, g)
+                for g in phase.guards
+                if g.reset is not None and g.input_driven and _past(g, x, cmd, params)
+            ),
+            None,
+        )
         # Markers relabel the phase without splitting the step: after one, the new
         # phase's guards are checked on the rest of the same step, from the marker.
-        a, x_a, hit, done = 0.0, x, None, False
-        while True:
+        a, x_a, done = 0.0, x, False
+        while hit is None:
             hit = _first_event(phase, x, x_a, x_new, cmd, a, dt, params)
             if hit is None or hit[2].reset is not None:
                 break
@@ -545,7 +559,7 @@ def simulate(
             if guard.name == "apex" and liftoffs >= config.hops:
                 done = True
                 break
-            a, x_a = s, x_e
+            a, x_a, hit = s, x_e, None
         u_check = cmd
         if hit is None or done:
             x, t = x_new, t + dt
@@ -555,8 +569,9 @@ def simulate(
             s, x_e, guard = hit
             ev = {"kind": guard.name, "t": t + s, "row": len(rows), "state": list(x_e) + pad}
             t = t + s
-            rows.append((t, phase.code, *x_e, *pad, cmd[0], cmd[1]))
-            measured.append(math.nan)  # the located event state is never measured
+            if s > 0:  # (at s = 0 the step's start row is the event's row)
+                rows.append((t, phase.code, *x_e, *pad, cmd[0], cmd[1]))
+                measured.append(math.nan)  # the located event state is never measured
             ev["row"] = len(rows)
             x = list(guard.reset(x_e, params))
             phase = table[guard.target]
