@@ -143,3 +143,65 @@ def test_both_controllers_share_the_clipped_target_angle():
     assert bvp.target_angle(-50.0) == pytest.approx(-clipped)
     x_f = float(tl.foot_placement(0.5, 0.4, bvp.T_s, bvp.cfg.k_dx))
     assert bvp.target_angle(0.5) == pytest.approx(np.arcsin(x_f / p.l0))
+
+
+ROBUST_NOISE = 3.0  # noise level at which the unguarded controller slipped in hop 1
+ROBUST_SEED = 0
+ROBUST_HOPS = 10
+
+
+def test_bvp_hops_through_noise_level_three():
+    # Before the friction cone, the feasibility guard and the input-driven contact events,
+    # this run slipped at the end of the first stance (and level 2 failed 4 of 4 seeds
+    # within 20 hops). The PD survives it, so the BVP controller must too.
+    noise = tl.NoiseModel().scaled(ROBUST_NOISE)
+    for make in (PDController, BVPController):
+        rec = simulate(make(), config=SimConfig(hops=ROBUST_HOPS), noise=noise, seed=ROBUST_SEED)
+        assert rec.failure is None, (make.name, rec.failure)
+        assert rec.hops == ROBUST_HOPS
+
+
+def test_friction_cone_bounds_the_ground_force():
+    from trajlib.phases import stance_forces
+
+    p = tl.HopperParams()
+    c = BVPController()
+    cfg = c.cfg
+    mu = p.mu - cfg.friction_reserve
+    offset = cfg.cone_offset * p.m * p.g
+    rng = np.random.default_rng(3)
+    clipped = 0
+    for _ in range(500):
+        l, gam = rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3)
+        dl, F_act, tau = rng.uniform(-2.5, 2.5), rng.uniform(-5, 5), rng.uniform(-3, 3)
+        obs = tl.controllers.Observation(0.0, True, 0, 0, 0, 0, l, gam, dl, 0.0, 0.0, 0.0)
+        out = c._inside_friction_cone(obs, F_act, tau)
+        _, n, t = stance_forces((l, gam, dl), (F_act, out), p)
+        if n - offset > 1e-9:
+            # inside the cone, and unchanged when the command already was
+            assert abs(t) <= mu * (n - offset) + 1e-9
+            _, n0, t0 = stance_forces((l, gam, dl), (F_act, tau), p)
+            if abs(t0) <= mu * (n0 - offset):
+                assert out == tau
+            else:
+                clipped += 1
+                # the nearest admissible torque lies on the cone's boundary
+                assert abs(t) == pytest.approx(mu * (n - offset), rel=1e-9, abs=1e-12)
+    assert clipped > 50
+
+
+def test_feasibility_guard_replans_without_the_liftoff_shift():
+    # An impossible leg-length reserve makes every shifted plan fail the guard, so each
+    # touchdown must end with δ = 0 after two re-plans, and say the plan is not feasible.
+    cfg = BVPControllerConfig(leg_length_reserve=0.5)
+    rec = simulate(BVPController(config=cfg), config=SimConfig(hops=3))
+    tds = [e for e in rec.events if e["kind"] == "touchdown"]
+    assert len(tds) == 3
+    for e in tds:
+        assert e["replans"] == 2 and e["liftoff_shift"] == 0.0 and e["plan_feasible"] == 0.0
+    default = simulate(BVPController(), config=SimConfig(hops=3))
+    assert all(
+        e["replans"] == 0 and e["plan_feasible"] == 1.0
+        for e in default.events
+        if e["kind"] == "touchdown"
+    )

@@ -2,7 +2,12 @@
 
 The normal ground force is 0 at both ends of a ``consistent`` stance by construction, so
 the checks run over the interior samples, and the friction check skips samples whose
-normal force lies inside a deadband (the ratio |T|/N is 0/0 at the ends).
+normal force lies inside a deadband (the ratio |T|/N is 0/0 at the ends). Just outside the
+deadband is where the ratio is largest (it tends to the ratio of the force rates), and a
+uniform grid of 201 samples steps over that zone in about one sample (N rises by ~0.8 N
+per T/200 at the defaults, the deadband is 0.49 N), so each end's first ``END_ZONE`` of
+T is sampled ``END_SAMPLES`` times more: a plan passed by the uniform grid alone slipped
+in simulation at |T|/N = 0.78 → 0.8 with N = 0.6 N.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ __all__ = [
 ]
 
 FEASIBILITY_SAMPLES = 201  # uniform samples over [0, T], endpoints excluded from checks
+END_SAMPLES = 40  # extra samples in each end zone, where N is small and |T|/N peaks
+END_ZONE = 0.02  # fraction of T at each end sampled with END_SAMPLES more points
 NORMAL_FORCE_EPS = 1e-6  # fraction of m·g by which N may dip below 0 (round-off)
 FRICTION_DEADBAND = 0.05  # fraction of m·g under which the friction ratio is not checked
 
@@ -69,14 +76,15 @@ def feasibility(traj: Trajectory, n: int = FEASIBILITY_SAMPLES) -> FeasibilityRe
     ----------
     traj : Trajectory
     n : int
-        Number of uniform samples over [0, T]; the two endpoints are excluded.
+        Number of uniform samples over [0, T]; the two endpoints are excluded, and
+        ``END_SAMPLES`` more lie in each end zone (see the module docstring).
 
     Returns
     -------
     FeasibilityReport
     """
     p = traj.params
-    t = traj.uniform_times(n)[1:-1]
+    t = _check_times(traj.duration, n)
     ch = traj.evaluate(t, ("l", "F", "tau", "grf_n", "grf_t"))
     mg = p.m * p.g
     N, Tt = ch["grf_n"], ch["grf_t"]
@@ -98,3 +106,12 @@ def feasibility(traj: Trajectory, n: int = FEASIBILITY_SAMPLES) -> FeasibilityRe
     }
     ok = all(np.isfinite(v) and v >= 0 for v in margins.values())
     return FeasibilityReport(n_min, ratio, peak_F, peak_tau, l_lo, l_hi, margins, bool(ok))
+
+
+def _check_times(duration: float, n: int) -> np.ndarray:
+    """Interior check times: ``n`` uniform samples, refined in both end zones, s."""
+    if int(n) < 2:
+        raise ValueError(f"n must be >= 2, got {n}")
+    interior = np.linspace(0.0, 1.0, int(n))[1:-1]
+    ends = np.linspace(0.0, END_ZONE, END_SAMPLES + 1)[1:]
+    return duration * np.unique(np.concatenate([interior, ends, 1.0 - ends]))

@@ -21,6 +21,25 @@ ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations on the closed-f
 plan, clipped to ±``max_liftoff_shift``) so that the predicted body angle at the next
 touchdown moves a fraction ``attitude_gain`` of the way to ψ_d.
 
+**Feasibility guard.** The shift is chosen on the cheap closed-form plan, and the free
+stance time follows the boundary conditions, so a large δ can give a plan that needs more
+friction than μ near liftoff or compresses the leg below l_min. Under measurement noise
+(level 2, ψ̇ read with σ = 0.02 rad/s) δ swung to its bound within a few hops and the
+hopper slipped or bottomed out in 4 of 4 seeds within 20 hops. So every stance plan is
+checked with :func:`trajlib.feasibility`; when it misses a margin (with
+``friction_reserve`` and ``leg_length_reserve`` on friction and leg length) and δ ≠ 0, it
+is solved again with δ/2 and then δ = 0, and the first plan that passes is flown (else
+the δ = 0 one). Attitude regulation thus never costs feasibility; the hop reports
+``replans`` and ``plan_feasible``.
+
+**Friction cone.** Near liftoff N → 0 while the feedback torque does not, so |T|/N
+blows up: at noise level 3 a plan with a friction ratio of 0.55 at liftoff slipped at
+0.78 → 0.8 with N = 0.6 N. With feedback on, the stance torque is therefore clipped so
+that the ground force predicted from the measured state and the commanded leg force
+stays inside |T| ≤ (μ − ``friction_reserve``)·(N − ``cone_offset``·m·g)
+(``friction_cone``); the offset keeps the bound under the ~0.1 N force errors of the
+noise where N is small.
+
 **Plan/plant mismatch.**
 - The stance plan runs out before the plant lifts off: the actuator goes passive
   (F_act = τ = 0) and the spring finishes the extension; the overrun time is reported at
@@ -54,6 +73,7 @@ from ..bvp import (
     solve_stance,
 )
 from ..errors import ParameterError
+from ..feasibility import feasibility
 from ..flight import flight_quintic
 from ..params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
 from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time, target_angle
@@ -150,6 +170,21 @@ class BVPControllerConfig:
         Fraction of the predicted ψ error removed per hop, 1.
     max_liftoff_shift : float
         Bound on the liftoff-angle shift δ, rad.
+    feasibility_guard : bool
+        Check every stance plan (:func:`trajlib.feasibility`) and, when a liftoff shift
+        makes it infeasible, re-plan with δ/2 and then δ = 0 (see the module docstring).
+    friction_cone : bool
+        With feedback on, clip the stance hip torque so that the ground force predicted
+        from the measured state stays inside the cone
+        |T| ≤ (μ − ``friction_reserve``)·(N − ``cone_offset``·m·g).
+    cone_offset : float
+        Normal force at the cone's apex, as a fraction of m·g: the force errors from
+        measurement and actuator noise (~0.1 N at noise level 3) then cannot carry |T|/N
+        past μ where N is small, 1.
+    friction_reserve : float
+        A guarded plan needs μ − max |T|/N ≥ this, 1; also the cone's reserve.
+    leg_length_reserve : float
+        A guarded plan needs min l − l_min ≥ this, m.
     psi_d : float
         Desired body angle at touchdown, rad.
     k_dx : float
@@ -168,6 +203,11 @@ class BVPControllerConfig:
     attitude: str = "liftoff-angle"
     attitude_gain: float = 0.5
     max_liftoff_shift: float = 0.1  # rad
+    feasibility_guard: bool = True
+    friction_cone: bool = True
+    cone_offset: float = 0.025  # of m·g
+    friction_reserve: float = 0.05  # 1, of μ − |T|/N
+    leg_length_reserve: float = 0.01  # m, above l_min
     psi_d: float = 0.0  # rad
     k_dx: float = FOOT_PLACEMENT_GAIN  # s
     T_s: float | None = None  # s
@@ -178,6 +218,9 @@ class BVPControllerConfig:
         if not 0 <= self.attitude_gain <= 1:
             raise ParameterError("attitude_gain", self.attitude_gain, "must lie in [0, 1]")
         check_positive("max_liftoff_shift", self.max_liftoff_shift, allow_zero=True)
+        check_positive("friction_reserve", self.friction_reserve, allow_zero=True)
+        check_positive("leg_length_reserve", self.leg_length_reserve, allow_zero=True)
+        check_positive("cone_offset", self.cone_offset, allow_zero=True)
         check_finite("psi_d", self.psi_d)
         if self.stance_time is not None:
             check_positive("stance_time", self.stance_time)
@@ -313,17 +356,18 @@ class BVPController(Controller):
         t0 = time.perf_counter()
         td = TouchdownState(obs.gamma, obs.dx, min(obs.dy, -MIN_TOUCHDOWN_SINK_SPEED))
         shift = self._liftoff_shift(td, obs)
-        b = self._boundary(td, shift)
-        T = None if self.cfg.free_time else self._fixed_time()
-        problem = StanceProblem(b, self.p, self.cfg.cost, T=T, dpsi0=obs.dpsi)
-        # solve_stance itself restarts from the closed-form seed when the warm start fails
-        sol = solve_stance(problem, self.cfg.solver, warm_start=self._warm)
+        shifts = [shift]
+        if self.cfg.feasibility_guard and shift != 0.0:
+            shifts += [0.5 * shift, 0.0]
+        replans = -1
+        for shift in shifts:
+            replans += 1
+            sol, traj, fallback = self._plan_stance(td, obs, shift)
+            safe = self._safe(traj) if self.cfg.feasibility_guard else True
+            if safe:
+                break
         if sol.success:
-            traj, fallback = sol.trajectory, 0
             self._warm = sol
-        else:
-            traj = closed_form_stance(b, self._closed_form_time(b), self.p, obs.dpsi)
-            fallback = 1
         self.plan = self._sample(traj, obs.t)
         self.plan_psi0 = obs.psi
         elapsed = time.perf_counter() - t0
@@ -346,8 +390,31 @@ class BVPController(Controller):
             fallback=fallback,
             plan_duration=traj.duration,
             liftoff_shift=shift,
+            replans=replans,
+            plan_feasible=float(safe),
         )
         return info
+
+    def _plan_stance(self, td: TouchdownState, obs: Observation, shift: float):
+        """Solve the stance from ``td`` ending at −γ_td + shift: (solution, plan, fallback)."""
+        b = self._boundary(td, shift)
+        T = None if self.cfg.free_time else self._fixed_time()
+        problem = StanceProblem(b, self.p, self.cfg.cost, T=T, dpsi0=obs.dpsi)
+        # solve_stance itself restarts from the closed-form seed when the warm start fails
+        sol = solve_stance(problem, self.cfg.solver, warm_start=self._warm)
+        if sol.success:
+            return sol, sol.trajectory, 0
+        return sol, closed_form_stance(b, self._closed_form_time(b), self.p, obs.dpsi), 1
+
+    def _safe(self, traj) -> bool:
+        """Whether a stance plan keeps every limit, with the configured reserves."""
+        report = feasibility(traj)
+        m, cfg = report.margins, self.cfg
+        return (
+            report.feasible
+            and m["friction"] >= cfg.friction_reserve
+            and m["leg_length"] >= cfg.leg_length_reserve
+        )
 
     def on_liftoff(self, obs: Observation) -> dict:
         info = {}
@@ -393,6 +460,34 @@ class BVPController(Controller):
 
     # --- the command --------------------------------------------------------------------
 
+    def _inside_friction_cone(self, obs: Observation, F_act: float, tau: float) -> float:
+        """The hip torque nearest ``tau`` with |T| ≤ (μ − reserve)·(N − offset·m·g).
+
+        The massless leg passes F along itself and τ/l across
+        (:func:`trajlib.phases.stance_forces`), so with the leg force fixed both ground
+        components are affine in τ: N = F cos γ − (τ/l) sin γ, T = −F sin γ − (τ/l) cos γ,
+        evaluated on the measured state. Each side of the cone bounds τ on one side; with
+        no admissible τ (F ≤ 0, the foot is unloading) the midpoint of the two bounds,
+        which is 0 at F = 0, is returned.
+        """
+        p = self.p
+        mu = p.mu - self.cfg.friction_reserve
+        F = p.k * (p.l0 - obs.l) - p.c * obs.dl + F_act
+        sg, cg = math.sin(obs.gamma), math.cos(obs.gamma)
+        # the cone's apex is moved up to N = offset, so the bound holds under force errors
+        # of about the offset even where N is small (near touchdown and liftoff)
+        n0 = F * cg - self.cfg.cone_offset * p.m * p.g
+        t0, a, b = -F * sg, -sg / obs.l, -cg / obs.l
+        lo, hi = -math.inf, math.inf
+        for coef, rhs in ((b - mu * a, mu * n0 - t0), (-b - mu * a, mu * n0 + t0)):
+            if coef > 0:
+                hi = min(hi, rhs / coef)
+            elif coef < 0:
+                lo = max(lo, rhs / coef)
+        if lo > hi:
+            return 0.5 * (lo + hi)
+        return min(max(tau, lo), hi)
+
     def _filter(self, errors: list[float]) -> list[float]:
         tf = self.cfg.gains.filter_time
         if tf == 0.0:
@@ -423,6 +518,8 @@ class BVPController(Controller):
             F -= p.m * (g.kp_l * e[0] + g.kd_l * e[1])
             tau -= p.m * l * l * (g.kp_gamma * e[2] + g.kd_gamma * e[3])
             tau += g.kp_psi * e[4] + g.kd_psi * e[5]
+            if self.cfg.friction_cone:
+                tau = self._inside_friction_cone(obs, F, tau)
             return F, tau
         if plan is None or obs.t > plan.t0 + plan.T + g.grace_time:
             # flight plan over, no touchdown yet: hold the touchdown angle
