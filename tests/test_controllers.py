@@ -166,28 +166,48 @@ def test_friction_cone_bounds_the_ground_force():
 
     p = tl.HopperParams()
     c = BVPController()
-    cfg = c.cfg
-    mu = p.mu - cfg.friction_reserve
-    offset = cfg.cone_offset * p.m * p.g
+    mu = p.mu - c.cfg.friction_reserve
+    offset = c.cfg.cone_offset * p.m * p.g
+
+    def inside(x, F_act, tau):
+        _, n, t = stance_forces(x, (F_act, tau), p)
+        return abs(t) <= mu * (n - offset) + 1e-9, t, n
+
+    strict = BVPController(config=BVPControllerConfig(cone_admits_plan=False))
     rng = np.random.default_rng(3)
     clipped = 0
     for _ in range(500):
         l, gam = rng.uniform(0.3, 0.5), rng.uniform(-0.3, 0.3)
-        dl, F_act, tau = rng.uniform(-2.5, 2.5), rng.uniform(-5, 5), rng.uniform(-3, 3)
+        dl, F_act = rng.uniform(-2.5, 2.5), rng.uniform(-5, 5)
+        tau, tau_plan = rng.uniform(-3, 3), rng.uniform(-0.2, 0.2)
+        x = (l, gam, dl)
         obs = tl.controllers.Observation(0.0, True, 0, 0, 0, 0, l, gam, dl, 0.0, 0.0, 0.0)
-        out = c._inside_friction_cone(obs, F_act, tau)
-        _, n, t = stance_forces((l, gam, dl), (F_act, out), p)
-        if n - offset > 1e-9:
-            # inside the cone, and unchanged when the command already was
-            assert abs(t) <= mu * (n - offset) + 1e-9
-            _, n0, t0 = stance_forces((l, gam, dl), (F_act, tau), p)
-            if abs(t0) <= mu * (n0 - offset):
-                assert out == tau
-            else:
-                clipped += 1
-                # the nearest admissible torque lies on the cone's boundary
-                assert abs(t) == pytest.approx(mu * (n - offset), rel=1e-9, abs=1e-12)
-    assert clipped > 50
+        out = c._inside_friction_cone(obs, F_act, tau, tau_plan)
+        ok_out, t, n = inside(x, F_act, out)
+        if inside(x, F_act, tau)[0]:
+            assert out == tau  # an admissible command is left alone
+        elif inside(x, F_act, tau_plan)[0]:
+            # clipped onto the cone's boundary, on the command's side of the plan
+            clipped += 1
+            assert ok_out
+            assert abs(t) == pytest.approx(mu * (n - offset), rel=1e-9, abs=1e-12)
+            assert (out - tau_plan) * (tau - tau_plan) >= 0 and abs(out - tau_plan) <= abs(
+                tau - tau_plan
+            )
+            # the strict cone clips the same way when the plan is inside it
+            assert strict._inside_friction_cone(obs, F_act, tau, tau_plan) == out
+        else:
+            strict_out = strict._inside_friction_cone(obs, F_act, tau, tau_plan)
+            ok_strict, t_s, n_s = inside(x, F_act, strict_out)
+            assert (
+                ok_strict
+                or n_s < offset + 1e-9
+                or abs(t_s) == pytest.approx(mu * (n_s - offset), rel=1e-9)
+            )
+            # the plan itself is outside: the feedback may not push any further out
+            assert min(tau, tau_plan) <= out <= max(tau, tau_plan)
+            assert abs(out - tau_plan) <= abs(tau - tau_plan)
+    assert clipped > 30
 
 
 def test_feasibility_guard_replans_without_the_liftoff_shift():

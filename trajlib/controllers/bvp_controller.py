@@ -38,7 +38,8 @@ blows up: at noise level 3 a plan with a friction ratio of 0.55 at liftoff slipp
 that the ground force predicted from the measured state and the commanded leg force
 stays inside |T| ≤ (μ − ``friction_reserve``)·(N − ``cone_offset``·m·g)
 (``friction_cone``); the offset keeps the bound under the ~0.1 N force errors of the
-noise where N is small.
+noise where N is small. The planned torque is always admitted, so only the feedback is
+clipped and a noise-free run is untouched.
 
 **Plan/plant mismatch.**
 - The stance plan runs out before the plant lifts off: the actuator goes passive
@@ -181,6 +182,12 @@ class BVPControllerConfig:
         Normal force at the cone's apex, as a fraction of m·g: the force errors from
         measurement and actuator noise (~0.1 N at noise level 3) then cannot carry |T|/N
         past μ where N is small, 1.
+    cone_admits_plan : bool
+        Always admit the planned torque (default), so that only the feedback is clipped
+        and a noise-free run is untouched. ``False`` clips the plan too (where the cone
+        is empty, at the ends of stance, to the midpoint of its two bounds): more robust
+        at noise level 5 (4 of 5 seeds hop 20 times, against 1 of 5) but the clipped
+        torque has kinks, which raise the noise-free stance jerk from 203 to 291 rad/s³.
     friction_reserve : float
         A guarded plan needs μ − max |T|/N ≥ this, 1; also the cone's reserve.
     leg_length_reserve : float
@@ -206,6 +213,7 @@ class BVPControllerConfig:
     feasibility_guard: bool = True
     friction_cone: bool = True
     cone_offset: float = 0.025  # of m·g
+    cone_admits_plan: bool = True
     friction_reserve: float = 0.05  # 1, of μ − |T|/N
     leg_length_reserve: float = 0.01  # m, above l_min
     psi_d: float = 0.0  # rad
@@ -460,15 +468,19 @@ class BVPController(Controller):
 
     # --- the command --------------------------------------------------------------------
 
-    def _inside_friction_cone(self, obs: Observation, F_act: float, tau: float) -> float:
-        """The hip torque nearest ``tau`` with |T| ≤ (μ − reserve)·(N − offset·m·g).
+    def _inside_friction_cone(
+        self, obs: Observation, F_act: float, tau: float, tau_plan: float
+    ) -> float:
+        """The hip torque nearest ``tau`` inside the friction cone, or the plan's own.
 
-        The massless leg passes F along itself and τ/l across
-        (:func:`trajlib.phases.stance_forces`), so with the leg force fixed both ground
-        components are affine in τ: N = F cos γ − (τ/l) sin γ, T = −F sin γ − (τ/l) cos γ,
-        evaluated on the measured state. Each side of the cone bounds τ on one side; with
-        no admissible τ (F ≤ 0, the foot is unloading) the midpoint of the two bounds,
-        which is 0 at F = 0, is returned.
+        The cone is |T| ≤ (μ − reserve)·(N − offset·m·g). The massless leg passes F along
+        itself and τ/l across (:func:`trajlib.phases.stance_forces`), so with the leg force
+        fixed both ground components are affine in τ: N = F cos γ − (τ/l) sin γ,
+        T = −F sin γ − (τ/l) cos γ, evaluated on the measured state; each side of the cone
+        bounds τ on one side. The planned torque ``tau_plan`` (already checked feasible,
+        with a reserve) is always admitted, so only the feedback is ever clipped and a
+        noise-free run is untouched; where the cone is empty (N below the offset, at the
+        ends of stance) the plan's torque alone is applied.
         """
         p = self.p
         mu = p.mu - self.cfg.friction_reserve
@@ -484,9 +496,11 @@ class BVPController(Controller):
                 hi = min(hi, rhs / coef)
             elif coef < 0:
                 lo = max(lo, rhs / coef)
+        if not self.cfg.cone_admits_plan:
+            return 0.5 * (lo + hi) if lo > hi else min(max(tau, lo), hi)
         if lo > hi:
-            return 0.5 * (lo + hi)
-        return min(max(tau, lo), hi)
+            return tau_plan
+        return min(max(tau, min(lo, tau_plan)), max(hi, tau_plan))
 
     def _filter(self, errors: list[float]) -> list[float]:
         tf = self.cfg.gains.filter_time
@@ -505,6 +519,7 @@ class BVPController(Controller):
             F, tau, l, dl, gam, dgam, psi, dpsi = plan.at(obs.t)
             if not fb:
                 return F, tau
+            tau_plan = tau
             e = self._filter(
                 [
                     obs.l - l,
@@ -519,7 +534,7 @@ class BVPController(Controller):
             tau -= p.m * l * l * (g.kp_gamma * e[2] + g.kd_gamma * e[3])
             tau += g.kp_psi * e[4] + g.kd_psi * e[5]
             if self.cfg.friction_cone:
-                tau = self._inside_friction_cone(obs, F, tau)
+                tau = self._inside_friction_cone(obs, F, tau, tau_plan)
             return F, tau
         if plan is None or obs.t > plan.t0 + plan.T + g.grace_time:
             # flight plan over, no touchdown yet: hold the touchdown angle
