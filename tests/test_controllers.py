@@ -219,6 +219,8 @@ def test_feasibility_guard_replans_without_the_liftoff_shift():
     assert len(tds) == 3
     for e in tds:
         assert e["replans"] == 2 and e["liftoff_shift"] == 0.0 and e["plan_feasible"] == 0.0
+    tot = run_totals(rec)
+    assert tot["n_replans"] == 6 and tot["n_infeasible_plans"] == 3
     default = simulate(BVPController(), config=SimConfig(hops=3))
     assert all(
         e["replans"] == 0 and e["plan_feasible"] == 1.0

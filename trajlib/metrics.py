@@ -211,6 +211,10 @@ def run_totals(rec: SimRecord) -> dict:
         out[f"n_{key}"] = sum(1 for x in v if x > MISMATCH_TOL)
         out[f"max_{key}_s"] = float(max(v)) if v else 0.0
     out["n_fallback"] = sum(1 for e in rec.events if e.get("fallback", 0) > 0)
+    # the BVP controller's feasibility guard: stance re-plans, and plans flown although
+    # even the one without a liftoff shift missed a margin
+    out["n_replans"] = sum(int(e.get("replans", 0)) for e in rec.events)
+    out["n_infeasible_plans"] = sum(1 for e in rec.events if e.get("plan_feasible") == 0.0)
     return out
 
 

@@ -399,7 +399,8 @@ class BVPController(Controller):
             plan_duration=traj.duration,
             liftoff_shift=shift,
             replans=replans,
-            plan_feasible=float(safe),
+            # NaN when the guard is off: the plan was not checked
+            plan_feasible=float(safe) if self.cfg.feasibility_guard else math.nan,
         )
         return info
 
