@@ -85,13 +85,18 @@ def main(argv=None) -> int:
             and b["controller"] == "bvp"
             and p["level"] == b["level"] == level
             and p["seed"] == b["seed"]
+            and p["failure"] is None
+            and b["failure"] is None
         ]
+        if not pairs:
+            print(f"{'':5} {'':>10} no seed where both completed: no jerk ratio")
+            continue
         ratios = {
             phase: statistics.median(p[f"jerk_{phase}"] / b[f"jerk_{phase}"] for p, b in pairs)
             for phase in ("stance", "flight")
         }
         print(
-            f"{'':5} {'':>10} PD/BVP peak jerk (median over seeds): "
+            f"{'':5} {'':>10} PD/BVP peak jerk (median over seeds both completed): "
             f"stance {ratios['stance']:.3g}, flight {ratios['flight']:.3g}"
         )
     if args.json:

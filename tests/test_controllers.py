@@ -152,13 +152,20 @@ ROBUST_HOPS = 10
 
 def test_bvp_hops_through_noise_level_three():
     # Before the friction cone, the feasibility guard and the input-driven contact events,
-    # this run slipped at the end of the first stance (and level 2 failed 4 of 4 seeds
-    # within 20 hops). The PD survives it, so the BVP controller must too.
+    # this run slipped at the end of the first stance (and at level 2 no seed of 4
+    # completed 20 hops). bench/robustness.py measures more seeds and levels.
     noise = tl.NoiseModel().scaled(ROBUST_NOISE)
-    for make in (PDController, BVPController):
-        rec = simulate(make(), config=SimConfig(hops=ROBUST_HOPS), noise=noise, seed=ROBUST_SEED)
-        assert rec.failure is None, (make.name, rec.failure)
-        assert rec.hops == ROBUST_HOPS
+    rec = simulate(
+        BVPController(), config=SimConfig(hops=ROBUST_HOPS), noise=noise, seed=ROBUST_SEED
+    )
+    assert rec.failure is None
+    assert rec.hops == ROBUST_HOPS
+    assert run_totals(rec)["n_infeasible_plans"] == 0
+
+
+def test_friction_reserve_must_leave_a_cone():
+    with pytest.raises(tl.ParameterError, match="friction_reserve"):
+        BVPController(config=BVPControllerConfig(friction_reserve=0.8))
 
 
 def test_friction_cone_bounds_the_ground_force():

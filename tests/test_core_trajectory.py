@@ -84,3 +84,25 @@ def test_feasibility_report_against_limits(params, solved):
         tl.Trajectory(solved.trajectory.backend, solved.duration, tight, "stance")
     )
     assert not rep2.feasible and rep2.margins["leg_force"] < 0
+
+
+@pytest.mark.parametrize("gamma", [0.05, 0.12])
+def test_friction_ratio_found_where_it_peaks_next_to_the_deadband(params, gamma):
+    # Off-nominal touchdowns peak in |T|/N just outside the deadband at the ends of stance.
+    # A fine grid is the reference; the uniform 201-sample grid alone misses 2-3% of it.
+    from trajlib.feasibility import FRICTION_DEADBAND
+
+    b = tl.stance_boundary(tl.TouchdownState(gamma, 0.4, -2.43), params)
+    traj = tl.solve_stance(tl.StanceProblem(b, params, tl.StanceCost(rho_u=1e4))).trajectory
+
+    def peak_ratio(t):
+        ch = traj.evaluate(t, ("grf_n", "grf_t"))
+        loaded = ch["grf_n"] > FRICTION_DEADBAND * params.m * params.g
+        return np.max(np.abs(ch["grf_t"][loaded]) / ch["grf_n"][loaded])
+
+    fine = peak_ratio(np.linspace(0.0, traj.duration, 200_001)[1:-1])
+    uniform = peak_ratio(traj.uniform_times(201)[1:-1])
+    got = tl.feasibility(traj).max_friction_ratio
+    assert fine - uniform > 0.01  # the case this refinement is for
+    assert got <= fine + 1e-12
+    assert fine - got < 0.25 * (fine - uniform)

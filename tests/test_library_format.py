@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -324,26 +325,37 @@ def test_temporary_of_a_killed_publisher_is_swept_by_the_next(tmp_path):
     target = tmp_path / "lib.h5"
     target.write_bytes(b"old")
     # a live publisher, mid-write: its temporary must survive the sweep
-    live = subprocess.Popen(
-        [sys.executable, "-c", _SLOW_PUBLISHER, str(target)], stdout=subprocess.PIPE, text=True
-    )
-    dead = subprocess.Popen(
-        [sys.executable, "-c", _SLOW_PUBLISHER, str(target)], stdout=subprocess.PIPE, text=True
-    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _SLOW_PUBLISHER, str(target)], stdout=subprocess.PIPE, text=True
+        )
+        for _ in range(2)
+    ]
+    live, dead = procs
+    # a killed earlier run with this process's pid (PID 1 in a container), and names
+    # this module never makes (kept, and no error: the pid overflows os.kill)
+    own_stale = tmp_path / f".lib.h5.tmp-{os.getpid()}-0123abcd"
+    own_stale.write_bytes(b"partial")
+    foreign = [tmp_path / ".lib.h5.tmp-99999999999999999999-abcd", tmp_path / ".lib.h5.tmp-x"]
+    for f in foreign:
+        f.write_bytes(b"not ours")
     try:
         live_tmp = Path(live.stdout.readline().strip())
         dead_tmp = Path(dead.stdout.readline().strip())
         dead.kill()  # SIGKILL: no cleanup handler runs
-        dead.wait()
+        dead.wait(timeout=30)
         assert dead_tmp.exists() and live_tmp.exists()
         assert target.read_bytes() == b"old"
 
         atomic_publish(target, lambda tmp: tmp.write_bytes(b"new"))
         assert target.read_bytes() == b"new"
-        assert not dead_tmp.exists()
-        assert live_tmp.exists()
+        assert not dead_tmp.exists() and not own_stale.exists()
+        assert live_tmp.exists() and all(f.exists() for f in foreign)
     finally:
-        live.kill()
-        live.wait()
+        for proc in procs:
+            proc.kill()
+            proc.wait(timeout=30)
     assert remove_stale_temporaries(target) == [live_tmp]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.h5"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["lib.h5", *(f.name for f in foreign)]
+    )

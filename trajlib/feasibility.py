@@ -6,8 +6,8 @@ normal force lies inside a deadband (the ratio |T|/N is 0/0 at the ends). Just o
 deadband is where the ratio is largest (it tends to the ratio of the force rates), and a
 uniform grid of 201 samples steps over that zone in about one sample (N rises by ~0.8 N
 per T/200 at the defaults, the deadband is 0.49 N), so each end's first ``END_ZONE`` of
-T is sampled ``END_SAMPLES`` times more: a plan passed by the uniform grid alone slipped
-in simulation at |T|/N = 0.78 → 0.8 with N = 0.6 N.
+T gets ``END_SAMPLES`` more samples (10× the uniform density there): a plan passed by
+the uniform grid alone slipped in simulation at |T|/N = 0.78 → 0.8 with N = 0.6 N.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .errors import ParameterError
 from .trajectory import Trajectory
 
 __all__ = [
@@ -111,7 +112,7 @@ def feasibility(traj: Trajectory, n: int = FEASIBILITY_SAMPLES) -> FeasibilityRe
 def _check_times(duration: float, n: int) -> np.ndarray:
     """Interior check times: ``n`` uniform samples, refined in both end zones, s."""
     if int(n) < 2:
-        raise ValueError(f"n must be >= 2, got {n}")
+        raise ParameterError("n", n, "must be >= 2")
     interior = np.linspace(0.0, 1.0, int(n))[1:-1]
     ends = np.linspace(0.0, END_ZONE, END_SAMPLES + 1)[1:]
     return duration * np.unique(np.concatenate([interior, ends, 1.0 - ends]))

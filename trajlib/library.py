@@ -49,7 +49,9 @@ import logging
 import math
 import os
 import platform
+import re
 import subprocess
+import threading
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -652,16 +654,19 @@ def fsync_dir(directory: str | os.PathLike) -> None:
         os.close(fd)
 
 
-_TMP_MARK = ".tmp-"  # temporaries are ".<name>.tmp-<pid>-<random>" beside the target
+_TMP_MARK = ".tmp-"  # temporaries are ".<name>.tmp-<pid>-<8 hex>" beside the target
+_TMP_TAIL = re.compile(r"([0-9]{1,10})-[0-9a-f]{8}")  # what follows the mark
+_IN_FLIGHT: set[str] = set()  # names of this process's temporaries being written
+_IN_FLIGHT_LOCK = threading.Lock()
 
 
 def _pid_alive(pid: int) -> bool:
-    """Whether a process with this id exists on this machine."""
+    """Whether a process with this id exists in this PID namespace (POSIX)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:  # it exists, under another user
+    except (PermissionError, OverflowError):  # another user's process; or not a real pid
         return True
     return True
 
@@ -669,10 +674,15 @@ def _pid_alive(pid: int) -> bool:
 def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
     """Delete temporaries of ``path`` left by publishers that were killed (SIGKILL, power).
 
-    A temporary is stale when the process id in its name no longer exists; a live
-    publisher's temporary is never touched, so concurrent jobs on one machine are safe.
-    Temporaries written from another machine on a shared filesystem would look stale if
-    their process id is unused here; do not publish one path from two machines at once.
+    Only names this module creates (``.<name>.tmp-<pid>-<8 hex digits>``) are considered.
+    One is stale when its process no longer exists, or when it carries this process's
+    own id but is not one this process is writing (a killed earlier run that had the
+    same pid, as PID 1 in a container). A live publisher's temporary is never touched
+    **within one PID namespace**: publishers in other containers or on other machines
+    sharing the directory look dead, so do not publish one path from two of those at
+    once. The sweep is housekeeping: a file it cannot remove is logged and skipped, it
+    never fails a publish. On non-POSIX systems, where ``os.kill(pid, 0)`` is not an
+    existence test, it does nothing.
 
     Parameters
     ----------
@@ -684,14 +694,32 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
     list of Path
         The files removed.
     """
+    if os.name != "posix":
+        return []
     path = Path(path)
     removed = []
     prefix = f".{path.name}{_TMP_MARK}"
-    for tmp in path.parent.glob(f"{glob.escape(prefix)}*"):
-        pid = tmp.name[len(prefix) :].split("-", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+    me = os.getpid()
+    try:
+        candidates = list(path.parent.glob(f"{glob.escape(prefix)}*"))
+    except OSError as exc:
+        log.warning("cannot list %s for stale temporaries: %s", path.parent, exc)
+        return []
+    for tmp in candidates:
+        match = _TMP_TAIL.fullmatch(tmp.name[len(prefix) :])
+        if match is None:
+            continue
+        pid = int(match.group(1))
+        with _IN_FLIGHT_LOCK:
+            ours = tmp.name in _IN_FLIGHT
+        if ours or (pid != me and _pid_alive(pid)):
+            continue
+        try:
             tmp.unlink(missing_ok=True)
-            removed.append(tmp)
+        except OSError as exc:
+            log.warning("cannot remove stale temporary %s: %s", tmp, exc)
+            continue
+        removed.append(tmp)
     if removed:
         log.info("removed %d stale temporary file(s) of %s", len(removed), path)
     return removed
@@ -719,6 +747,8 @@ def atomic_publish(path: str | os.PathLike, write) -> Path:
     path = Path(path)
     remove_stale_temporaries(path)
     tmp = path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    with _IN_FLIGHT_LOCK:
+        _IN_FLIGHT.add(tmp.name)
     try:
         write(tmp)
         with open(tmp, "rb+") as fh:
@@ -728,6 +758,9 @@ def atomic_publish(path: str | os.PathLike, write) -> Path:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    finally:
+        with _IN_FLIGHT_LOCK:
+            _IN_FLIGHT.discard(tmp.name)
     return path
 
 

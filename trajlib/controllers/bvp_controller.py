@@ -39,7 +39,8 @@ that the ground force predicted from the measured state and the commanded leg fo
 stays inside |T| ≤ (μ − ``friction_reserve``)·(N − ``cone_offset``·m·g)
 (``friction_cone``); the offset keeps the bound under the ~0.1 N force errors of the
 noise where N is small. The planned torque is always admitted, so only the feedback is
-clipped and a noise-free run is untouched.
+clipped (where the cone is empty, at the first and last steps of a stance, the plan's
+torque is applied alone); noise-free, the stance jerk goes from 203 to 207 rad/s³.
 
 **Plan/plant mismatch.**
 - The stance plan runs out before the plant lifts off: the actuator goes passive
@@ -184,10 +185,10 @@ class BVPControllerConfig:
         past μ where N is small, 1.
     cone_admits_plan : bool
         Always admit the planned torque (default), so that only the feedback is clipped
-        and a noise-free run is untouched. ``False`` clips the plan too (where the cone
-        is empty, at the ends of stance, to the midpoint of its two bounds): more robust
-        at noise level 5 (4 of 5 seeds hop 20 times, against 1 of 5) but the clipped
-        torque has kinks, which raise the noise-free stance jerk from 203 to 291 rad/s³.
+        (noise-free stance jerk 207 rad/s³, 203 with no cone). ``False`` clips the plan
+        too (where the cone is empty, at the ends of stance, to the midpoint of its two
+        bounds): more robust at noise level 5 (4 of 5 seeds hop 20 times, against 1 of
+        5) but the clipped torque has kinks: noise-free stance jerk 291 rad/s³.
     friction_reserve : float
         A guarded plan needs μ − max |T|/N ≥ this, 1; also the cone's reserve.
     leg_length_reserve : float
@@ -275,6 +276,10 @@ class BVPController(Controller):
         self.p = params or HopperParams()
         self.gait = gait or GaitTarget()
         self.cfg = config or BVPControllerConfig()
+        if not self.cfg.friction_reserve < self.p.mu:
+            raise ParameterError(
+                "friction_reserve", self.cfg.friction_reserve, f"must be < mu = {self.p.mu}"
+            )
         self.T_s = self.cfg.T_s or self.p.stance_half_period
         self.plan: _Plan | None = None
         self.stance = False
@@ -472,16 +477,19 @@ class BVPController(Controller):
     def _inside_friction_cone(
         self, obs: Observation, F_act: float, tau: float, tau_plan: float
     ) -> float:
-        """The hip torque nearest ``tau`` inside the friction cone, or the plan's own.
+        """The hip torque nearest ``tau`` admitted by the friction cone.
 
         The cone is |T| ≤ (μ − reserve)·(N − offset·m·g). The massless leg passes F along
         itself and τ/l across (:func:`trajlib.phases.stance_forces`), so with the leg force
         fixed both ground components are affine in τ: N = F cos γ − (τ/l) sin γ,
         T = −F sin γ − (τ/l) cos γ, evaluated on the measured state; each side of the cone
-        bounds τ on one side. The planned torque ``tau_plan`` (already checked feasible,
-        with a reserve) is always admitted, so only the feedback is ever clipped and a
-        noise-free run is untouched; where the cone is empty (N below the offset, at the
-        ends of stance) the plan's torque alone is applied.
+        bounds τ on one side. With ``cone_admits_plan`` the admitted set is the interval
+        spanned by the cone and the planned torque ``tau_plan`` (already checked feasible,
+        with a reserve, on the planned state), so the result may lie outside the cone but
+        never further out than the plan; only the feedback is clipped. Where the cone is
+        empty (N below the offset, at the ends of stance) the plan's torque alone is
+        applied. Without it the result is clipped into the cone (the midpoint of the two
+        bounds where the cone is empty).
         """
         p = self.p
         mu = p.mu - self.cfg.friction_reserve
