@@ -291,7 +291,9 @@ class StanceLookup:
             Body angle at touchdown, rad.
         """
         x = self.as_points(points)
-        smp = self.interpolate(x)
+        return self._trajectories(x, self.interpolate(x), dpsi0, psi0)
+
+    def _trajectories(self, x, smp: InterpolatedSamples, dpsi0, psi0) -> list[Trajectory]:
         lib = self.library
         return [
             entry_trajectory(
@@ -315,13 +317,17 @@ class StanceLookup:
         margins : dict of str to ndarray, shape (m,)
             Per margin name, the minimum over the cell's corners.
         """
-        cell, _ = self.locate(points)
+        return self._cell_feasibility(self.locate(points)[0])
+
+    def _cell_feasibility(self, cell: np.ndarray):
         idx = tuple(cell.T)
         return self.cell_feasible[idx], {m: self.cell_margins[m][idx] for m in MARGIN_NAMES}
 
     def error_estimate(self, points) -> list[dict[str, float | None]]:
         """The library's held-out error estimate of each point's cell (see LookupResult)."""
-        cell, _ = self.locate(points)
+        return self._cell_errors(self.locate(points)[0])
+
+    def _cell_errors(self, cell: np.ndarray) -> list[dict[str, float | None]]:
         h = self.library.heldout
         out = []
         for c in cell:
@@ -354,13 +360,13 @@ class StanceLookup:
         x = self.as_points(point)
         if x.shape[0] != 1:
             raise ParameterError("point", x.shape, "is expected to be one point")
-        traj = self.trajectories(x, dpsi0=dpsi0, psi0=psi0)[0]
-        cell, _ = self.locate(x)
-        feasible, margins = self.feasibility(x)
+        smp = self.interpolate(x)  # locates the cell once, for everything below
+        traj = self._trajectories(x, smp, dpsi0, psi0)[0]
+        feasible, margins = self._cell_feasibility(smp.cell)
         return LookupResult(
             traj,
-            tuple(int(c) for c in cell[0]),
-            self.error_estimate(x)[0],
+            tuple(int(c) for c in smp.cell[0]),
+            self._cell_errors(smp.cell)[0],
             feasible=bool(feasible[0]),
             margins={m: float(v[0]) for m, v in margins.items()},
         )
