@@ -24,13 +24,13 @@ from trajlib import (
     Trajectory,
     TrajlibError,
     default_rho_t,
-    empty_records,
     entry_trajectory,
     solve_stance,
 )
 
 from .grid import GridSpec
 from .shards import GRID, ShardTask, heldout_points
+from .solve import empty_result
 
 __all__ = [
     "assemble_grid",
@@ -58,9 +58,8 @@ def assemble_grid(spec: GridSpec, results: list[tuple[ShardTask, dict]]) -> Stan
     G = spec.shape
     n = int(np.prod(G))
     N = spec.time_samples
-    records = {k: v.reshape(-1) for k, v in empty_records(G).items()}
-    flat = np.full((n, 2, 4, N), np.nan)
-    psi = np.full((n, 3, N), np.nan)
+    records = empty_result(n, N)
+    flat, psi = records.pop("flat"), records.pop("psi")
     seen = np.zeros(n, dtype=np.int64)
     for task, res in results:
         if task.kind != GRID:
@@ -122,11 +121,9 @@ def heldout_check(
     """Compare interpolation against the direct held-out solves; per-cell error estimates."""
     points, kind, cell = heldout_points(spec)
     m, C = points.shape[0], len(ERROR_CHANNELS)
-    status = np.full(m, int(SolveStatus.ERROR), dtype=np.int8)
-    solve_time = np.full(m, np.nan)
-    flat = np.full((m, 2, 4, spec.time_samples), np.nan)
-    psi = np.full((m, 3, spec.time_samples), np.nan)
-    duration = np.full(m, np.nan)
+    blank = empty_result(m, spec.time_samples)
+    status, solve_time, duration = blank["status"], blank["solve_time"], blank["duration"]
+    flat, psi = blank["flat"], blank["psi"]
     for task, res in results:
         if task.kind == GRID:
             continue

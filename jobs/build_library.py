@@ -37,7 +37,7 @@ from .execute import MissingExtraError, run_shards
 from .grid import GridSpec, GridSpecError, load_spec, parse_spec, spec_digest
 from .shards import ShardStore, WorkDirError, plan_grid, plan_heldout
 
-__all__ = ["main", "build", "BuildReport", "EXIT_CODES"]
+__all__ = ["main", "build", "BuildReport"]
 
 EXIT_OK = 0
 EXIT_INVALID = 1
@@ -46,15 +46,6 @@ EXIT_SPEC = 3
 EXIT_LIBRARY = 4
 EXIT_MISSING_EXTRA = 5
 EXIT_INTERRUPTED = 130
-EXIT_CODES = {
-    "ok": EXIT_OK,
-    "invalid": EXIT_INVALID,
-    "usage": EXIT_USAGE,
-    "spec": EXIT_SPEC,
-    "library": EXIT_LIBRARY,
-    "missing-extra": EXIT_MISSING_EXTRA,
-    "interrupted": EXIT_INTERRUPTED,
-}
 PARTS_SUFFIX = ".parts"
 
 

@@ -417,11 +417,7 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
         raise GridSpecError(
             f"`problem.convention` must be one of {CONVENTIONS}, but got {convention!r}."
         )
-    attitude = problem.get("attitude", False)
-    if not isinstance(attitude, bool):
-        raise GridSpecError(
-            f"`problem.attitude` is expected to be true or false, but got {attitude!r}."
-        )
+    attitude = _boolean(problem.get("attitude", False), "problem.attitude")
     params = _build(HopperParams, _table(raw, "params"), "params")
     cost = _build(StanceCost, _table(raw, "cost"), "cost")
     solver = _build(SolverOptions, _table(raw, "solver"), "solver")

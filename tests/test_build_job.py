@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jobs.assemble import check_fresh_points
+from jobs.assemble import DEFAULT_FRESH_SEED, check_fresh_points
 from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY, EXIT_OK, EXIT_SPEC, build, main
 from jobs.grid import GridSpecError, load_spec, parse_spec
 from jobs.shards import plan_grid, plan_heldout, snake_order
@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 # A few more points than `tiny`, so that a run lasts long enough to be killed mid-way.
 KILL_OVERRIDES = ["axes.gamma.count=5", "axes.dx.values=[0.35, 0.4, 0.45]", "library.shard_size=2"]
 FRESH_POINTS = 30  # fresh random points for the coverage check
-FRESH_SEED = 12345
+FRESH_SEED = DEFAULT_FRESH_SEED
 TIGHT_FRICTION = 0.5  # params.mu at which some tiny-grid entries slip (margins 0.22..0.74 at 0.8)
 COVERAGE_REQUIRED = 0.95
 POLL_INTERVAL = 0.005  # s
@@ -45,8 +45,14 @@ def _env() -> dict[str, str]:
     return env
 
 
-def _cli(*args: str, **kw) -> list[str]:
+def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "jobs.build_library", *args]
+
+
+def _build_tiny(out: Path, *overrides: str, workers: int = 1) -> int:
+    """``hopper-library build`` of the tiny spec in-process, with ``--set`` overrides."""
+    args = ["build", str(TINY), "--out", str(out), "-j", str(workers), "--no-progress"]
+    return main([*args, *(a for o in overrides for a in ("--set", o))])
 
 
 @pytest.fixture(scope="module")
@@ -158,11 +164,12 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path):
     done = len(list(parts.glob("*.npz")))
     assert 1 <= done < n_shards, f"kill landed after {done} of {n_shards} shards"
     assert not out.exists()
-    assert not any(p.name.startswith(f".{out.name}.tmp") for p in out.parent.iterdir())
 
     resumed = subprocess.run(cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=180)
     assert resumed.returncode == EXIT_OK, resumed.stderr
     assert f"{done} shards resumed" in resumed.stdout
+    # a shard temporary the kill left mid-write is swept when that shard is published
+    assert not list(tmp_path.rglob("*.tmp-*"))
     lib = read_library(out)
     assert data_digests(lib) == data_digests(reference)
     assert not parts.exists()
@@ -187,19 +194,7 @@ def test_resume_skips_finished_shards(reference, tmp_path):
 def test_solve_that_raises_is_a_recorded_failure(tmp_path):
     # dl = +0.5 m/s makes the vertical touchdown speed positive: the problem cannot be built.
     out = tmp_path / "raise.h5"
-    code = main(
-        [
-            "build",
-            str(TINY),
-            "--out",
-            str(out),
-            "-j",
-            "1",
-            "--no-progress",
-            "--set",
-            "axes.dl.values=[-2.5, -2.4, 0.5]",
-        ]
-    )
+    code = _build_tiny(out, "axes.dl.values=[-2.5, -2.4, 0.5]")
     assert code == EXIT_INVALID  # published, but only 8 of 12 entries converged
     lib = read_library(out)
     status, msg = lib.records["status"], lib.records["message"]
@@ -217,19 +212,7 @@ def test_solve_that_raises_is_a_recorded_failure(tmp_path):
 
 def test_solve_past_its_time_limit_is_a_recorded_failure(tmp_path):
     out = tmp_path / "timeout.h5"
-    code = main(
-        [
-            "build",
-            str(TINY),
-            "--out",
-            str(out),
-            "-j",
-            "2",
-            "--no-progress",
-            "--set",
-            "solver.time_limit=1e-6",
-        ]
-    )
+    code = _build_tiny(out, "solver.time_limit=1e-6", workers=2)
     assert code == EXIT_INVALID
     lib = read_library(out)
     assert np.all(lib.records["status"] == SolveStatus.TIMEOUT)
@@ -244,7 +227,7 @@ def test_heldout_estimate_covers_fresh_random_points(reference):
     assert chk.covered / chk.tested >= COVERAGE_REQUIRED, (
         f"covered {chk.covered}/{chk.tested}, ratios {np.round(chk.ratios, 2)}"
     )
-    # The estimate is not vacuous: the errors are within a factor ~10 of it.
+    # The estimate is not vacuous: the errors are within a factor ~20 of it.
     assert np.median(chk.ratios) > 0.05
 
 
@@ -277,8 +260,7 @@ def test_validate_command_and_spec_errors(reference, tmp_path):
 def test_build_that_converges_nothing_exits_invalid(tmp_path, capsys):
     # γ = 1.6 rad is beyond the leg's reach of a valid stance: no entry converges.
     out = tmp_path / "none.h5"
-    args = ["build", str(TINY), "--out", str(out), "-j", "1", "--no-progress"]
-    code = main([*args, "--set", "axes.gamma.values=[1.6, 1.7]"])
+    code = _build_tiny(out, "axes.gamma.values=[1.6, 1.7]")
     err = capsys.readouterr().err
     assert code == EXIT_INVALID
     assert "only 0 of 8 entries converged" in err and "fails validation" in err

@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
+from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY  # validate: fails; unreadable
 from trajlib.library import (
     ERROR_CHANNELS,
     MARGIN_NAMES,
@@ -46,7 +47,6 @@ DATA = Path(__file__).parent / "data"
 COMMITTED_VERSIONS = ("1.0.0", "1.1.0")
 COMMITTED = DATA / f"stance-library-{SCHEMA_VERSION}.h5"
 REPO = Path(__file__).resolve().parents[1]
-EXIT_INVALID, EXIT_LIBRARY = 1, 4  # hopper-library validate: fails checks; cannot be read
 
 
 @pytest.fixture(scope="module")

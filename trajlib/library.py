@@ -60,6 +60,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .bvp import SolveStatus
 from .errors import TrajlibError
 from .params import HopperParams
 from .trajectory import CHANNEL_UNITS, SampledBackend, Trajectory
@@ -360,7 +361,7 @@ class StanceLibrary:
     @property
     def converged(self) -> np.ndarray:
         """Boolean mask of shape G."""
-        return self.records["status"] == 0
+        return self.records["status"] == SolveStatus.CONVERGED
 
     @property
     def feasible(self) -> np.ndarray:
@@ -431,11 +432,9 @@ def empty_records(shape: tuple[int, ...]) -> dict[str, np.ndarray]:
     for name, (dtype, _, _) in RECORD_FIELDS.items():
         if dtype.startswith("f"):
             out[name] = np.full(shape, np.nan)
-        elif dtype.startswith("S"):
-            out[name] = np.zeros(shape, dtype=dtype)
         else:
             out[name] = np.zeros(shape, dtype=dtype)
-    out["status"][...] = 13  # SolveStatus.ERROR until a result is filled in
+    out["status"][...] = SolveStatus.ERROR  # until a result is filled in
     out["warm_from"][...] = -1
     return out
 
@@ -832,7 +831,7 @@ def write_library(path: str | os.PathLike, lib: StanceLibrary) -> Path:
                 "m*s^-k*T^k (l), rad*s^-k*T^k (gamma): derivatives w.r.t. s"
             )
             f["entries/flat"].attrs["dims"] = _json(
-                list(lib.axis_names) + ["output[l,gamma]", "order[0..3]", "s"]
+                list(lib.axis_names) + [f"output[{','.join(FLAT_OUTPUTS)}]", "order[0..3]", "s"]
             )
             f["entries/psi"].attrs["units"] = "rad"
             f["entries/psi"].attrs["dims"] = _json(
