@@ -63,8 +63,7 @@ def main(argv=None) -> None:
             continue
         t_c = median_time(lambda pr=pr: tl.solve_stance(pr, colloc), args.repeats)
         t_b = median_time(lambda pr=pr: tl.solve_stance(pr, scipy_bvp), max(3, args.repeats // 2))
-        method = "collocation" if pr.attitude is None else "solve_bvp*"
-        star = "*" if method != "collocation" else " "
+        star = "*" if a.method != "collocation" else " "
         print(f"{name:48s} {1e3 * t_c:10.1f}{star}  {1e3 * t_b:10.1f} {t_b / t_c:7.1f}")
     # Warm start: a neighbouring touchdown, as in the library's in-shard continuation.
     pr = tl.StanceProblem(boundary, params, tl.StanceCost(rho_u=RHO_U))

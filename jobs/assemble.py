@@ -100,7 +100,7 @@ def _cost_dict(spec: GridSpec) -> dict:
     if not free:
         rho_t = 0.0
     elif spec.cost.rho_t is None:
-        rho_t = default_rho_t(spec.params, replace(spec.cost, rho_u=0.0, rho_t=0.0))
+        rho_t = default_rho_t(spec.params, spec.cost)
     else:
         rho_t = spec.cost.rho_t
     d["rho_t_effective"], d["free_time"] = float(rho_t), free

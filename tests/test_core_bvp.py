@@ -38,6 +38,7 @@ def test_time_cost_gives_analytic_free_time(rho_t, T_notes):
         seed = tl.solve_stance(replace(pr, T=0.5 * T_ref), tl.SolverOptions(method=method))
         sol = tl.solve_stance(pr, tl.SolverOptions(tol=1e-8, method=method), warm_start=seed)
         assert sol.success, sol.message
+        assert sol.method == method and sol.seed == "warm"  # no silent fallback or restart
         assert sol.duration == pytest.approx(T_ref, rel=1e-6)
 
 

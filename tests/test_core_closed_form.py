@@ -31,6 +31,7 @@ def test_stance_bvp_matches_closed_form(params, nominal, method):
     seed = tl.solve_stance(tl.StanceProblem(paper, params, T=T), opts)
     sol = tl.solve_stance(tl.StanceProblem(nominal, params, T=T), opts, warm_start=seed)
     assert sol.success, sol.message
+    assert sol.method == method and sol.seed == "warm"  # no silent fallback or restart
     t = np.linspace(0, T, 257)
     ref = _quintic_flat(nominal, T, t)
     got = sol.trajectory.flat(t).transpose(1, 0, 2)

@@ -64,8 +64,10 @@ def test_sampled_backend_reproduces_spline(solved):
 
 def test_two_node_sampled_backend_is_the_exact_quintic(params, nominal):
     T = 0.25
-    traj = tl.closed_form_stance(nominal, T, params)
     coef = tl.quintic_coefficients(nominal.start.reshape(3, 2), nominal.end.reshape(3, 2), T)
+    ends = tl.quintic_eval(coef[..., None], np.array([0.0, 1.0]), 2)  # (3, 2, 2): k, out, s
+    backend = tl.SampledBackend([0.0, 1.0], ends.transpose(1, 0, 2), np.zeros((3, 2)))
+    traj = tl.Trajectory(backend, T, params, "stance")
     s = np.linspace(0, 1, 77)
     ref = tl.quintic_eval(coef[..., None], s, 3) / T ** np.arange(4)[:, None, None]
     got = traj.flat(s * T)

@@ -197,7 +197,7 @@ class StanceProblem:
         if not self.free_time:
             return 0.0
         if self.cost.rho_t is None:
-            return default_rho_t(self.params, replace(self.cost, rho_u=0.0, rho_t=0.0))
+            return default_rho_t(self.params, self.cost)
         return self.cost.rho_t
 
 
@@ -455,7 +455,8 @@ def passive_stance_time(boundary: StanceBoundary, params: HopperParams) -> float
     """Duration of an unactuated stance (spring and damper only) from the touchdown state, s.
 
     Integrates the stance EOM with F = k(l0 − l) − c l̇ and τ = 0 until the leg is back at
-    l0. Used as the seed of the free-time solve. Falls back to π√(m/k) if the leg never
+    l0. It gives T_nom, the nominal stance time behind the default ρ_t (the free-time
+    seed comes from :func:`optimal_free_time`). Falls back to π√(m/k) if the leg never
     re-extends within 5 half-periods.
     """
     from .dynamics import stance_rhs  # local: dynamics imports nothing from here
@@ -487,7 +488,6 @@ def _nominal(params: HopperParams, gait: GaitTarget) -> tuple[StanceBoundary, fl
     return b, passive_stance_time(b, params)
 
 
-@lru_cache(maxsize=64)
 def default_rho_t(
     params: HopperParams, cost: StanceCost | None = None, gait: GaitTarget | None = None
 ) -> float:
@@ -495,12 +495,16 @@ def default_rho_t(
 
     T_nom is the passive-spring stance time of the nominal hop (0.2638 s at the defaults),
     so a pure min-jerk free-time solve of the nominal hop lands on T* = T_nom: 3.40e5 at
-    the defaults. It depends on the parameters and the default gait only, so that every
-    problem of a library shares one cost.
+    the defaults. It depends on the parameters, the cost's jerk weights and the default
+    gait only (not on ρ_u or ρ_t), so that every problem of a library shares one cost.
     """
-    cost = cost or StanceCost()
-    b, T_nom = _nominal(params, gait or GaitTarget())
-    W = cost.jerk_weights(params)
+    W = (cost or StanceCost()).jerk_weights(params)
+    return _default_rho_t(params, tuple(W), gait or GaitTarget())
+
+
+@lru_cache(maxsize=64)
+def _default_rho_t(params: HopperParams, W: tuple[float, float], gait: GaitTarget) -> float:
+    b, T_nom = _nominal(params, gait)
     h = _FD_STEP * T_nom
     return float(-(min_jerk_cost(b, T_nom + h, W) - min_jerk_cost(b, T_nom - h, W)) / (2 * h))
 
@@ -592,6 +596,7 @@ class _Raw:
     niter: int
     max_residual: float
     bc_residual: float
+    method: str  # the solver that produced it: "collocation" or "solve_bvp"
 
 
 def _bc_split(problem: StanceProblem):
@@ -645,6 +650,7 @@ def _solve_once(
             r.niter,
             r.residual,
             r.bc_residual,
+            "collocation",
         )
     s = np.linspace(0.0, 1.0, _INITIAL_MESH)
     kw = dict(
@@ -663,7 +669,16 @@ def _solve_once(
     res = float(np.max(sol.rms_residuals)) if sol.rms_residuals.size else math.nan
     bc_res = float(np.max(np.abs(sys.bc(sol.y[:, 0], sol.y[:, -1], sol.p))))
     return _Raw(
-        sol.status, f"solve_bvp: {sol.message}", sol.sol, sol.x, sol.y, T, sol.niter, res, bc_res
+        sol.status,
+        f"solve_bvp: {sol.message}",
+        sol.sol,
+        sol.x,
+        sol.y,
+        T,
+        sol.niter,
+        res,
+        bc_res,
+        "solve_bvp",
     )
 
 
@@ -776,14 +791,13 @@ def solve_stance(
     window = (T_WINDOW[0] * p.stance_half_period, T_WINDOW[1] * p.stance_half_period)
     try:
         raw, iters, seed = _solve_with_homotopy(problem, options, warm_start, deadline)
-        method = options.method if problem.attitude is None else "solve_bvp"
-        if raw.status != 0 and method == "collocation":
+        if raw.status != 0 and raw.method == "collocation":
             first = raw.message
             fallback = replace(options, method="solve_bvp")
             raw, more, seed = _solve_with_homotopy(problem, fallback, None, deadline)
             iters += more
-            method = "solve_bvp"
             raw.message = f"{first}; fell back to {raw.message}"
+        method = raw.method
     except SolveTimeout as exc:
         return StanceSolution(SolveStatus.TIMEOUT, str(exc), solve_time=time.perf_counter() - t0)
     except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError) as exc:

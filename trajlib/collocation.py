@@ -223,7 +223,7 @@ def solve_collocation(
 def _solve(rhs, jac, bc_left, bc_right, guess, T, free_time, terminal, tol, deadline, degrees):
     li, lv = (np.asarray(a) for a in bc_left)
     ri, rv = (np.asarray(a) for a in bc_right)
-    n = len(guess(np.zeros(1)))
+    n = li.size + ri.size  # one boundary condition per state (checked by _Discretisation)
     total_iter = 0
     status, message = 1, "residual above tol at the largest degree"
     Z = None

@@ -77,12 +77,14 @@ def stance_accelerations(l, gamma, dl, dgamma, u1, u2, params: HopperParams):
     return ddl, ddgamma
 
 
-def actuator_force(Y, params: HopperParams):
+def actuator_force(Y, params: HopperParams, u1=None):
     """Leg force beyond the passive spring and damper, N.
 
     F_act = F − k (l0 − l) + c l̇, where the passive leg pushes with k (l0 − l) − c l̇.
+    ``u1`` (the leg force per unit mass, m/s²) may be passed when already known.
     """
-    u1, _ = stance_inputs(Y, params)
+    if u1 is None:
+        u1, _ = stance_inputs(Y, params)
     l, dl = Y[0], Y[2]
     return params.m * u1 - params.k * (params.l0 - l) + params.c * dl
 
@@ -118,10 +120,7 @@ def ground_reaction(Y, params: HopperParams):
 
 def _effort_terms(Y, params: HopperParams):
     u1, u2 = stance_inputs(Y, params)
-    l, dl = Y[0], Y[2]
-    a1 = u1 - params.k / params.m * (params.l0 - l) + params.c / params.m * dl
-    a2 = u2 / params.l0
-    return a1, a2
+    return actuator_force(Y, params, u1) / params.m, u2 / params.l0
 
 
 def effort(Y, params: HopperParams):

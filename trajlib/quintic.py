@@ -9,6 +9,8 @@ Every function broadcasts over leading axes, so 10⁶ sets are one call.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["quintic_coefficients", "quintic_eval", "quintic_jerk_cost", "quintic_costates"]
@@ -42,6 +44,9 @@ def quintic_coefficients(start, end, T):
     return np.stack(np.broadcast_arrays(p0, v0, a0 / 2, c3, c4, c5))
 
 
+_FALLING = [[float(math.perm(j, k)) for j in range(6)] for k in range(6)]  # j!/(j-k)!
+
+
 def quintic_eval(coef, s, order: int = 3):
     """Derivatives of the quintic with respect to normalised time.
 
@@ -62,12 +67,11 @@ def quintic_eval(coef, s, order: int = 3):
     c = np.asarray(coef, dtype=float)
     s = np.asarray(s, dtype=float)
     out = []
-    # Horner on the k-th derivative polynomial; falling factorials k!/(k-j)!.
+    # Horner on the k-th derivative polynomial, with the falling factorials j!/(j-k)!.
     for k in range(order + 1):
         acc = np.zeros(np.broadcast_shapes(c.shape[1:], s.shape))
         for j in range(5, k - 1, -1):
-            factor = np.prod(np.arange(j - k + 1, j + 1)) if k else 1.0
-            acc = acc * s + factor * c[j]
+            acc = acc * s + _FALLING[k][j] * c[j]
         out.append(acc)
     return np.stack(out)
 

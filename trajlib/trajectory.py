@@ -23,7 +23,7 @@ from typing import Protocol
 import numpy as np
 
 from .errors import ExtrapolationError, ParameterError
-from .flatness import ground_reaction, phase_input_rate, phase_inputs
+from .flatness import actuator_force, ground_reaction, phase_input_rate, phase_inputs
 from .params import HopperParams, check_positive
 from .quintic import quintic_coefficients, quintic_eval
 
@@ -310,7 +310,7 @@ class Trajectory:
         out["u1"], out["u2"] = u1, u2
         out["F"], out["tau"] = p.m * u1, p.m * u2
         if self.phase == "stance":
-            out["F_act"] = out["F"] - p.k * (p.l0 - Y[0]) + p.c * Y[2]
+            out["F_act"] = actuator_force(Y, p, u1)
             out["grf_n"], out["grf_t"] = ground_reaction(Y, p)
         else:
             zero = np.zeros_like(u1)
