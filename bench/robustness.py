@@ -60,15 +60,16 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path, help="also write every run's result here")
     args = ap.parse_args(argv)
+    # noise level 0 draws nothing, so every seed gives the same run: one is enough
     tasks = [
         (name, level, seed, args.hops)
         for level in args.levels
-        for seed in range(args.seeds)
+        for seed in range(args.seeds if level > 0 else 1)
         for name in CONTROLLERS
     ]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(_run, tasks))
-    print(f"{args.seeds} seeds × {args.hops} hops per level")
+    print(f"{args.seeds} seeds × {args.hops} hops per level (level 0: one run, deterministic)")
     print(f"{'level':>5} {'controller':>10} {'completed':>9} {'median hops':>11}  failures")
     for level in args.levels:
         for name in CONTROLLERS:

@@ -10,8 +10,8 @@ from sim_runs import LONG_HOPS, NOISE_SEED, NOISY_HOPS, run
 
 import trajlib as tl
 from trajlib.controllers import BVPController, BVPControllerConfig, PDController
-from trajlib.controllers.pd import MAX_PLACEMENT_FRACTION
 from trajlib.metrics import jerk_stats, run_totals, tracking
+from trajlib.placement import MAX_PLACEMENT_FRACTION
 from trajlib.simulate import SimConfig, simulate
 
 # Documented bounds (docs/simulator.md), noise-free, after the first 10 hops.

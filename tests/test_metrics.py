@@ -49,10 +49,20 @@ def test_jerk_stencil_exact_on_a_cubic_and_never_straddles():
 
 
 def test_jumps_reported_at_phase_change():
-    rec = _synthetic(lambda t: 0.0 * t)
-    j = phase_jumps(rec)
-    assert j["touchdown"]["ddgamma"]["values"]  # one jump, of the stance dynamics' γ̈
-    assert np.isfinite(j["touchdown"]["ddgamma"]["max_abs"])
+    # Flight with a hip torque τ: γ̈ = τ/J_leg. Stance at rest with the leg tilted and no
+    # input: an inverted pendulum, γ̈ = g sin γ / l. The jump is the difference, F jumps
+    # from 0 to the spring's k(l0 − l) and τ from its flight value to 0.
+    p = tl.HopperParams()
+    tau, gam, l = 0.05, 0.1, 0.45
+    rec = _synthetic(lambda t: gam + 0.0 * t)
+    n_flight = int(np.sum(rec.phase == 1))
+    rec.state[n_flight:, 0], rec.state[n_flight:, 1] = l, gam
+    rec.u[:n_flight, 1] = tau
+    j = phase_jumps(rec)["touchdown"]
+    assert len(j["ddgamma"]["values"]) == 1
+    assert j["ddgamma"]["values"][0] == pytest.approx(p.g * np.sin(gam) / l - tau / p.J_leg)
+    assert j["F"]["values"][0] == pytest.approx(p.k * (p.l0 - l))
+    assert j["tau"]["values"][0] == pytest.approx(-tau)
 
 
 def test_bvp_jumps_small_in_force_and_torque():

@@ -43,13 +43,9 @@ APEX_COMPONENTS = ("y", "dx", "gamma", "dgamma", "psi", "dpsi")
 FD_STEPS = (1e-4, 1e-4, 1e-4, 1e-3, 1e-4, 1e-3)  # central-difference steps, units of each
 
 
-def _stance_rows(rec: SimRecord) -> np.ndarray:
-    return rec.phase >= 2
-
-
 def contact_segments(rec: SimRecord) -> list[tuple[int, int, str]]:
     """Runs of rows with one contact state: (first row, end row exclusive, contact)."""
-    st = _stance_rows(rec)
+    st = rec.stance
     cut = np.flatnonzero(st[1:] != st[:-1]) + 1
     edges = np.concatenate([[0], cut, [st.size]])
     return [
@@ -178,7 +174,7 @@ def tracking(
         }
 
     psi_all = np.abs(rec.state[:, 6].copy())
-    st = _stance_rows(rec)
+    st = rec.stance
     psi_all[st] = np.abs(rec.state[st, 4])
     return {
         "touchdown_angle_error": pack(td_err),

@@ -15,6 +15,7 @@ __all__ = [
     "foot_placement",
     "touchdown_angle",
     "target_angle",
+    "MAX_PLACEMENT_FRACTION",
     "flight_time",
     "apex_vertical_speed",
 ]
@@ -63,7 +64,18 @@ def touchdown_angle(x_f, params: HopperParams):
     return np.arcsin(x_f / params.l0)
 
 
-def target_angle(dx, dx_d, T_s, params: HopperParams, *, k_dx: float, max_fraction: float):
+MAX_PLACEMENT_FRACTION = 0.9  # |x_f| is clipped to this fraction of l0 by default
+
+
+def target_angle(
+    dx,
+    dx_d,
+    T_s,
+    params: HopperParams,
+    *,
+    k_dx: float,
+    max_fraction: float = MAX_PLACEMENT_FRACTION,
+):
     """Touchdown angle from the forward speed: Raibert's placement, clipped, as an angle, rad.
 
     γ_d = asin(x_f / l0) with x_f = :func:`foot_placement` clipped to ±``max_fraction``·l0.
@@ -80,7 +92,8 @@ def target_angle(dx, dx_d, T_s, params: HopperParams, *, k_dx: float, max_fracti
     k_dx : float
         Speed-error gain, s.
     max_fraction : float
-        Largest |x_f| as a fraction of l0, in (0, 1).
+        Largest |x_f| as a fraction of l0, in (0, 1); default
+        :data:`MAX_PLACEMENT_FRACTION`.
 
     Returns
     -------

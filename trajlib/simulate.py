@@ -295,6 +295,11 @@ class SimRecord:
     def events_of(self, kind: str) -> list:
         return [e for e in self.events if e["kind"] == kind]
 
+    @property
+    def stance(self) -> np.ndarray:
+        """Which rows are in contact (the two stance phases), bool."""
+        return self.phase >= PHASE_CODES["loading"]
+
     def channels(self) -> dict[str, np.ndarray]:
         """Every channel per row; see :func:`record_channels`."""
         return record_channels(self)
@@ -368,7 +373,7 @@ def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
     """
     p = rec.params
     S, u = rec.state.T, rec.u.T
-    st = rec.phase >= PHASE_CODES["loading"]
+    st = rec.stance
     out = {"t": rec.t, "stance": st}
     with np.errstate(all="ignore"):  # flight rows are not stance states; masked below
         sd = stance_rhs(S[:4], u, p)

@@ -18,7 +18,9 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import NamedTuple
 
-__all__ = ["Observation", "Controller"]
+from ..placement import target_angle
+
+__all__ = ["Observation", "Controller", "RaibertPlacement"]
 
 
 class Observation(NamedTuple):
@@ -58,6 +60,18 @@ class Observation(NamedTuple):
     dgamma: float
     psi: float
     dpsi: float
+
+
+class RaibertPlacement:
+    """The touchdown-angle choice the PD and BVP controllers share.
+
+    Uses the controller's model ``p``, its ``gait``, the expected stance time ``T_s`` (s)
+    and the speed gain ``k_dx`` (s).
+    """
+
+    def target_angle(self, dx: float) -> float:
+        """Touchdown angle γ_d from the forward speed, rad (:func:`trajlib.target_angle`)."""
+        return target_angle(dx, self.gait.dx, self.T_s, self.p, k_dx=self.k_dx)
 
 
 class Controller(ABC):

@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -74,14 +74,14 @@ from ..bvp import (
     optimal_free_time,
     solve_stance,
 )
+from ..dynamics import passive_leg_force
 from ..errors import ParameterError
 from ..feasibility import feasibility
 from ..flight import flight_quintic
 from ..params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
-from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time, target_angle
+from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time
 from ..quintic import quintic_eval
-from .base import Controller, Observation
-from .pd import MAX_PLACEMENT_FRACTION
+from .base import Controller, Observation, RaibertPlacement
 
 __all__ = ["FeedbackGains", "BVPControllerConfig", "BVPController", "PLAN_SAMPLES"]
 
@@ -254,7 +254,7 @@ class _Plan:
         return [x + w * (y - x) for x, y in zip(a, b, strict=True)]
 
 
-class BVPController(Controller):
+class BVPController(RaibertPlacement, Controller):
     """Online minimum-jerk controller.
 
     Parameters
@@ -281,6 +281,7 @@ class BVPController(Controller):
                 "friction_reserve", self.cfg.friction_reserve, f"must be < mu = {self.p.mu}"
             )
         self.T_s = self.cfg.T_s or self.p.stance_half_period
+        self.k_dx = self.cfg.k_dx
         self.plan: _Plan | None = None
         self.stance = False
         self.gamma_d = 0.0
@@ -291,17 +292,6 @@ class BVPController(Controller):
         self.dt = 1e-4
 
     # --- planning ---------------------------------------------------------------------
-
-    def target_angle(self, dx: float) -> float:
-        """Touchdown angle γ_d from the forward speed, rad (as the PD controller)."""
-        return target_angle(
-            dx,
-            self.gait.dx,
-            self.T_s,
-            self.p,
-            k_dx=self.cfg.k_dx,
-            max_fraction=MAX_PLACEMENT_FRACTION,
-        )
 
     def _boundary(self, td: TouchdownState, shift: float) -> StanceBoundary:
         b = stance_boundary(td, self.p, self.gait, self.cfg.convention)
@@ -493,7 +483,7 @@ class BVPController(Controller):
         """
         p = self.p
         mu = p.mu - self.cfg.friction_reserve
-        F = p.k * (p.l0 - obs.l) - p.c * obs.dl + F_act
+        F = passive_leg_force(obs.l, obs.dl, p) + F_act
         sg, cg = math.sin(obs.gamma), math.cos(obs.gamma)
         # the cone's apex is moved up to N = offset, so the bound holds under force errors
         # of about the offset even where N is small (near touchdown and liftoff)
@@ -585,8 +575,3 @@ class BVPController(Controller):
                 Counter(s["method"] for s in self.solves if s["kind"] == "stance")
             ),
         }
-
-
-def default_bvp_config(**changes) -> BVPControllerConfig:
-    """``BVPControllerConfig()`` with ``changes`` applied (``dataclasses.replace``)."""
-    return replace(BVPControllerConfig(), **changes)

@@ -25,12 +25,9 @@ import math
 from dataclasses import dataclass
 
 from ..params import GaitTarget, HopperParams, check_finite, check_positive
-from ..placement import target_angle
-from .base import Controller, Observation
+from .base import Controller, Observation, RaibertPlacement
 
 __all__ = ["PDGains", "PDController", "PAPER_GAINS"]
-
-MAX_PLACEMENT_FRACTION = 0.9  # |x_f| is clipped to this fraction of l0
 
 
 @dataclass(frozen=True)
@@ -79,7 +76,7 @@ PAPER_GAINS = PDGains(
 )
 
 
-class PDController(Controller):
+class PDController(RaibertPlacement, Controller):
     """The Raibert PD baseline.
 
     Parameters
@@ -103,20 +100,10 @@ class PDController(Controller):
         self.gait = gait or GaitTarget()
         self.gains = gains or PDGains()
         self.T_s = self.gains.T_s or self.p.stance_half_period
+        self.k_dx = self.gains.k_dx
         self.gamma_d = 0.0
         self.thrust: float | None = None
         self.t_touchdown: float | None = None
-
-    def target_angle(self, dx: float) -> float:
-        """Touchdown angle γ_d from the forward speed, rad (see ``placement.target_angle``)."""
-        return target_angle(
-            dx,
-            self.gait.dx,
-            self.T_s,
-            self.p,
-            k_dx=self.gains.k_dx,
-            max_fraction=MAX_PLACEMENT_FRACTION,
-        )
 
     def on_liftoff(self, obs: Observation) -> dict:
         if self.gains.T_s is None and self.t_touchdown is not None:
