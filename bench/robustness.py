@@ -1,6 +1,6 @@
 """Noise robustness: how many runs of each controller complete their hops, per noise level.
 
-For each noise level (a multiple of ``trajlib.noise.NoiseModel()``) and each seed, the PD
+For each noise level (a multiple of ``trajlib.sim.noise.NoiseModel()``) and each seed, the PD
 and the BVP controller hop ``--hops`` times from the default apex; a run counts as
 completed when it ends with no failure. Prints, per level and controller, the completed
 runs, the median hops reached and the failure reasons, plus the BVP controller's true-state
@@ -24,10 +24,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trajlib.controllers import BVPController, PDController  # noqa: E402
-from trajlib.metrics import jerk_stats  # noqa: E402
-from trajlib.noise import NoiseModel  # noqa: E402
-from trajlib.simulate import SimConfig, simulate  # noqa: E402
+from trajlib.sim.controllers import BVPController, PDController  # noqa: E402
+from trajlib.sim.metrics import jerk_stats  # noqa: E402
+from trajlib.sim.noise import NoiseModel  # noqa: E402
+from trajlib.sim.simulate import SimConfig, simulate  # noqa: E402
 
 CONTROLLERS = {"pd": PDController, "bvp": BVPController}
 

@@ -242,7 +242,7 @@ class GridSpec:
         v = self.inputs(point)
         gamma, dx = v["gamma"], v["dx"]
         if "dl" in v:
-            # l̇ = −ẋ sin γ + ẏ cos γ at l = l0 (trajlib.coords).
+            # l̇ = −ẋ sin γ + ẏ cos γ at l = l0 (trajlib.model.coords).
             dy = (v["dl"] + dx * math.sin(gamma)) / math.cos(gamma)
         else:
             dy = v["dy"]

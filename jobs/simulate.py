@@ -168,7 +168,7 @@ def _parser() -> argparse.ArgumentParser:
         "--noise",
         type=float,
         default=1.0,
-        help="noise level, multiple of trajlib.noise.NoiseModel() (default 1)",
+        help="noise level, multiple of trajlib.sim.noise.NoiseModel() (default 1)",
     )
     p.add_argument("--seed", type=_seed, default=0, help="noise seed, >= 0 (default 0)")
     p.add_argument("--dt", type=float, default=1e-4, help="time step, s")

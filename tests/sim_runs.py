@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from functools import cache
 
-from trajlib.controllers import BVPController, PDController
-from trajlib.noise import NoiseModel
-from trajlib.simulate import SimConfig, simulate
+from trajlib.sim.controllers import BVPController, PDController
+from trajlib.sim.noise import NoiseModel
+from trajlib.sim.simulate import SimConfig, simulate
 
 LONG_HOPS = 50  # the stability horizon
 NOISY_HOPS = 6  # enough stances for the jerk comparison

@@ -25,7 +25,7 @@ from trajlib.library import (
     read_library,
     validate_library,
 )
-from trajlib.lookup import InfeasibleCellError, StanceLookup, UnconvergedCellError
+from trajlib.library.lookup import InfeasibleCellError, StanceLookup, UnconvergedCellError
 
 DATA = Path(__file__).parent / "data"
 TINY = DATA / "tiny.toml"

@@ -9,10 +9,10 @@ import pytest
 from sim_runs import LONG_HOPS, NOISE_SEED, NOISY_HOPS, run
 
 import trajlib as tl
-from trajlib.controllers import BVPController, BVPControllerConfig, PDController
-from trajlib.metrics import jerk_stats, run_totals, tracking
-from trajlib.placement import MAX_PLACEMENT_FRACTION
-from trajlib.simulate import SimConfig, simulate
+from trajlib.model.placement import MAX_PLACEMENT_FRACTION
+from trajlib.sim.controllers import BVPController, BVPControllerConfig, PDController
+from trajlib.sim.metrics import jerk_stats, run_totals, tracking
+from trajlib.sim.simulate import SimConfig, simulate
 
 # Documented bounds (docs/simulator.md), noise-free, after the first 10 hops.
 TOUCHDOWN_ANGLE_BOUND = 1e-3  # rad, every hop
@@ -107,7 +107,7 @@ def test_plan_plant_mismatch_is_handled(key, plant, model):
 
 def test_flight_hold_after_plan_end():
     c = BVPController()
-    obs = tl.controllers.Observation(0.0, False, 0.0, 0.8, 0.4, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
+    obs = tl.Observation(0.0, False, 0.0, 0.8, 0.4, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0)
     c.start(obs, 1e-4)
     T = c.plan.T
     late = obs._replace(t=T + 1.0, gamma=c.gamma_d + 0.01)
@@ -120,7 +120,7 @@ def test_flight_hold_after_plan_end():
 def test_stance_plan_runs_out_goes_passive():
     c = BVPController()
     td = tl.nominal_touchdown(tl.HopperParams())
-    obs = tl.controllers.Observation(
+    obs = tl.Observation(
         0.0, True, 0.0, 0.498, td.dx, td.dy, 0.5, td.gamma, -2.46, -0.364, 0.0, 0.0
     )
     c.start(obs, 1e-4)
@@ -169,7 +169,7 @@ def test_friction_reserve_must_leave_a_cone():
 
 
 def test_friction_cone_bounds_the_ground_force():
-    from trajlib.phases import stance_forces
+    from trajlib.sim.phases import stance_forces
 
     p = tl.HopperParams()
     c = BVPController()
@@ -188,7 +188,7 @@ def test_friction_cone_bounds_the_ground_force():
         dl, F_act = rng.uniform(-2.5, 2.5), rng.uniform(-5, 5)
         tau, tau_plan = rng.uniform(-3, 3), rng.uniform(-0.2, 0.2)
         x = (l, gam, dl)
-        obs = tl.controllers.Observation(0.0, True, 0, 0, 0, 0, l, gam, dl, 0.0, 0.0, 0.0)
+        obs = tl.Observation(0.0, True, 0, 0, 0, 0, l, gam, dl, 0.0, 0.0, 0.0)
         out = c._inside_friction_cone(obs, F_act, tau, tau_plan)
         ok_out, t, n = inside(x, F_act, out)
         if inside(x, F_act, tau)[0]:

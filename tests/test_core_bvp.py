@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import brentq
 
 import trajlib as tl
-from trajlib.bvp import min_jerk_cost
+from trajlib.planning import min_jerk_cost
 
 NOTES_BC = tl.StanceBoundary(
     np.array([1, 0.2, -1, 0, 0, 0.0]), np.array([1, -0.2, 1, 0, 0, 0.0]), "paper"

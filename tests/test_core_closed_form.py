@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import trajlib as tl
-from trajlib.bvp import min_jerk_cost
+from trajlib.planning import min_jerk_cost
 
 
 def _quintic_flat(boundary, T, t):

@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import trajlib as tl
-from trajlib.flatness import effort, effort_gradient, effort_hessian, u2_gradient, u2_hessian
+from trajlib.model.flatness import effort, effort_gradient, effort_hessian, u2_gradient, u2_hessian
 
 
 def test_coordinates_round_trip():

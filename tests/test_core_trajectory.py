@@ -92,7 +92,7 @@ def test_feasibility_report_against_limits(params, solved):
 def test_friction_ratio_found_where_it_peaks_next_to_the_deadband(params, gamma):
     # Off-nominal touchdowns peak in |T|/N just outside the deadband at the ends of stance.
     # A fine grid is the reference; the uniform 201-sample grid alone misses 2-3% of it.
-    from trajlib.feasibility import FRICTION_DEADBAND
+    from trajlib.planning.feasibility import FRICTION_DEADBAND
 
     b = tl.stance_boundary(tl.TouchdownState(gamma, 0.4, -2.43), params)
     traj = tl.solve_stance(tl.StanceProblem(b, params, tl.StanceCost(rho_u=1e4))).trajectory

@@ -33,7 +33,7 @@ from trajlib.library import (
     validate_library,
     write_library,
 )
-from trajlib.lookup import (
+from trajlib.library.lookup import (
     InfeasibleCellError,
     OutsideGridError,
     StanceLookup,

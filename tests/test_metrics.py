@@ -7,8 +7,8 @@ import pytest
 from sim_runs import run
 
 import trajlib as tl
-from trajlib.controllers import BVPController
-from trajlib.metrics import (
+from trajlib.sim.controllers import BVPController
+from trajlib.sim.metrics import (
     apex_vector,
     effort_stats,
     leg_angle_jerk,
@@ -16,8 +16,8 @@ from trajlib.metrics import (
     return_map_analysis,
     summarize,
 )
-from trajlib.noise import MEASURED_SIGNALS
-from trajlib.simulate import SimRecord
+from trajlib.sim.noise import MEASURED_SIGNALS
+from trajlib.sim.simulate import SimRecord
 
 DT = 1e-4
 

@@ -11,10 +11,10 @@ from scipy.integrate import solve_ivp
 from sim_runs import run
 
 import trajlib as tl
-from trajlib.controllers import PDController
-from trajlib.controllers.base import Controller
-from trajlib.noise import NoiseModel
-from trajlib.phases import (
+from trajlib.sim.controllers import PDController
+from trajlib.sim.controllers.base import Controller
+from trajlib.sim.noise import NoiseModel
+from trajlib.sim.phases import (
     PHASE_CODES,
     flight_derivative,
     measure_stance,
@@ -22,7 +22,7 @@ from trajlib.phases import (
     stance_derivative,
     stance_forces,
 )
-from trajlib.simulate import (
+from trajlib.sim.simulate import (
     FailureLimits,
     SimConfig,
     SimRecord,
@@ -127,7 +127,7 @@ def test_energy_conserved_through_passive_undamped_hop():
         initial=apex_state(0.8, 0.4, tl.nominal_touchdown(params).gamma),
     )
     assert rec.failure is None and rec.hops == 1
-    from trajlib.metrics import contact_segments
+    from trajlib.sim.metrics import contact_segments
 
     energies = []
     for a, b, contact in contact_segments(rec):

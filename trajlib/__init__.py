@@ -2,61 +2,18 @@
 
 Based on Slade, Powell & Howland, "Optimal control of a single leg hopper by Liouvillian
 system reduction", with the corrections listed in docs/conventions.md.
+
+The package is four layers, each importing only those below it (docs/architecture.md)::
+
+    sim       phases, RK4 runs, noise, controllers, metrics
+    library   the HDF5 format (schema, write, read, validate, publish) and lookup
+    planning  quintic, stance/flight BVPs, trajectory type, feasibility
+    model     parameters, coordinates, dynamics, flatness, boundary conditions
+
+Every public name is re-exported here; import from ``trajlib``.
 """
 
-from .boundary import (
-    CONVENTIONS,
-    StanceBoundary,
-    TouchdownState,
-    flat_state_at_contact,
-    nominal_touchdown,
-    stance_boundary,
-)
-from .bvp import (
-    T_WINDOW,
-    AttitudeTarget,
-    SolverOptions,
-    SolveStatus,
-    StanceProblem,
-    StanceSolution,
-    closed_form_stance,
-    default_rho_t,
-    min_jerk_cost,
-    nominal_stance_time,
-    optimal_free_time,
-    passive_stance_time,
-    solve_stance,
-)
-from .controllers import (
-    BVPController,
-    BVPControllerConfig,
-    Controller,
-    FeedbackGains,
-    Observation,
-    PDController,
-    PDGains,
-)
-from .coords import cartesian_to_polar, polar_to_cartesian
-from .dynamics import flight_rhs, passive_leg_force, stance_rhs
-from .errors import (
-    ConventionError,
-    ExtrapolationError,
-    IllPosedProblemError,
-    ParameterError,
-    SolveTimeout,
-    TrajlibError,
-)
-from .feasibility import FeasibilityReport, feasibility
-from .flatness import (
-    actuator_force,
-    effort,
-    effort_gradient,
-    ground_reaction,
-    phase_inputs,
-    stance_accelerations,
-    stance_inputs,
-)
-from .flight import FlightPlan, LiftoffState, plan_flight, solve_flight_bvp
+from ._version import __version__ as __version__
 from .library import (
     BRANCH_CODES,
     DEFAULT_TIME_SAMPLES,
@@ -75,12 +32,19 @@ from .library import (
     Axis,
     HeldOut,
     IncompleteLibraryError,
+    InfeasibleCellError,
+    InterpolatedSamples,
     LibraryCorruptError,
     LibraryError,
     LibraryFormatError,
     LibraryUnreadableError,
+    LookupFailed,
+    LookupResult,
+    OutsideGridError,
     SchemaVersionError,
     StanceLibrary,
+    StanceLookup,
+    UnconvergedCellError,
     ValidationReport,
     atomic_publish,
     data_digests,
@@ -92,59 +56,101 @@ from .library import (
     validate_library,
     write_library,
 )
-from .lookup import (
-    InfeasibleCellError,
-    InterpolatedSamples,
-    LookupFailed,
-    LookupResult,
-    OutsideGridError,
-    StanceLookup,
-    UnconvergedCellError,
+from .model import (
+    CONVENTIONS,
+    FOOT_PLACEMENT_GAIN,
+    ConventionError,
+    ExtrapolationError,
+    GaitTarget,
+    HopperParams,
+    IllPosedProblemError,
+    ParameterError,
+    SolveTimeout,
+    StanceBoundary,
+    StanceCost,
+    TouchdownState,
+    TrajlibError,
+    actuator_force,
+    apex_vertical_speed,
+    cartesian_to_polar,
+    effort,
+    effort_gradient,
+    flat_state_at_contact,
+    flight_rhs,
+    flight_time,
+    foot_placement,
+    ground_reaction,
+    nominal_touchdown,
+    passive_leg_force,
+    phase_inputs,
+    polar_to_cartesian,
+    stance_accelerations,
+    stance_boundary,
+    stance_inputs,
+    stance_rhs,
+    target_angle,
+    touchdown_angle,
 )
-from .metrics import (
+from .planning import (
+    CHANNEL_UNITS,
+    CHANNELS,
+    DEFAULT_SAMPLES,
+    T_WINDOW,
+    AttitudeTarget,
+    FeasibilityReport,
+    FlightPlan,
+    LiftoffState,
+    SampledBackend,
+    SolverOptions,
+    SolveStatus,
+    SplineBackend,
+    StanceProblem,
+    StanceSolution,
+    Trajectory,
+    closed_form_stance,
+    default_rho_t,
+    feasibility,
+    min_jerk_cost,
+    nominal_stance_time,
+    optimal_free_time,
+    passive_stance_time,
+    plan_flight,
+    quintic_coefficients,
+    quintic_eval,
+    quintic_jerk_cost,
+    solve_flight_bvp,
+    solve_stance,
+)
+from .sim import (
+    DEFAULT_DT,
+    FAILURE_REASONS,
+    BVPController,
+    BVPControllerConfig,
+    ContactModel,
+    Controller,
+    FailureLimits,
+    FeedbackGains,
+    InitialState,
+    NoiseModel,
+    Observation,
+    PDController,
+    PDGains,
+    SimConfig,
+    SimRecord,
     apex_map,
+    apex_state,
     effort_stats,
     jerk_stats,
     leg_angle_jerk,
     phase_jumps,
+    phase_table,
     return_map_analysis,
+    rk4_step,
     run_totals,
+    simulate,
     summarize,
     tracking,
 )
-from .noise import NoiseModel
-from .params import GaitTarget, HopperParams, StanceCost
-from .phases import ContactModel, phase_table
-from .placement import (
-    FOOT_PLACEMENT_GAIN,
-    apex_vertical_speed,
-    flight_time,
-    foot_placement,
-    target_angle,
-    touchdown_angle,
-)
-from .quintic import quintic_coefficients, quintic_eval, quintic_jerk_cost
-from .simulate import (
-    DEFAULT_DT,
-    FAILURE_REASONS,
-    FailureLimits,
-    InitialState,
-    SimConfig,
-    SimRecord,
-    apex_state,
-    rk4_step,
-    simulate,
-)
-from .trajectory import (
-    CHANNEL_UNITS,
-    CHANNELS,
-    DEFAULT_SAMPLES,
-    SampledBackend,
-    SplineBackend,
-    Trajectory,
-)
-
-__version__ = "0.1.0"
 
 __all__ = [
     "atomic_publish",

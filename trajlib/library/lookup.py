@@ -1,4 +1,4 @@
-"""Multilinear lookup in a stance library, returning :class:`~trajlib.trajectory.Trajectory`.
+"""Multilinear lookup in a stance library, returning :class:`~trajlib.Trajectory`.
 
 The stored samples are s-derivatives on a normalised-time grid, so the lookup interpolates
 the samples (at fixed s) and the duration T separately, then rebuilds a trajectory whose
@@ -28,9 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ParameterError, TrajlibError
-from .library import ERROR_CHANNELS, MARGIN_NAMES, StanceLibrary, entry_trajectory
-from .trajectory import Trajectory
+from ..model.errors import ParameterError, TrajlibError
+from ..planning.trajectory import Trajectory
+from .container import StanceLibrary, entry_trajectory
+from .schema import ERROR_CHANNELS, MARGIN_NAMES
 
 __all__ = [
     "LookupFailed",

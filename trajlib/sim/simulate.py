@@ -9,26 +9,23 @@ Marker guards (apex, normal force armed) only relabel the phase: the step is not
 and the new phase's guards are checked on the rest of the same step, from the marker's
 event state, so a contact change in the same step is still found.
 
-The model, guards and resets are in :mod:`trajlib.phases`; the noise in
-:mod:`trajlib.noise`; the controllers in :mod:`trajlib.controllers`.
+The model, guards and resets are in :mod:`trajlib.sim.phases`; the noise in
+:mod:`trajlib.sim.noise`; the controllers in :mod:`trajlib.sim.controllers`.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import brentq
 
+from ..model.errors import ParameterError
+from ..model.params import GaitTarget, HopperParams, check_positive
 from .controllers.base import Controller, Observation
-from .dynamics import stance_rhs
-from .errors import ParameterError
 from .noise import NoiseModel, NoiseSource
-from .params import GaitTarget, HopperParams, check_positive
 from .phases import (
     FLIGHT_DIM,
     PHASE_CODES,
@@ -36,6 +33,7 @@ from .phases import (
     phase_table,
     stance_forces,
 )
+from .record import RECORD_SCHEMA_VERSION, SimRecord, record_channels
 
 __all__ = [
     "DEFAULT_DT",
@@ -58,7 +56,6 @@ DEFAULT_DT = 1e-4  # s, the paper's time step
 # ~0.75 s, so it never cuts a healthy run short
 HORIZON_PER_HOP = 3.0
 EVENT_XTOL = 1e-13  # s, absolute tolerance of the event time
-RECORD_SCHEMA_VERSION = 1
 FAILURE_REASONS = (
     "fall",  # CoM height below the limit
     "slip",  # |tangential| > μ·normal with the normal force above the deadband
@@ -138,7 +135,7 @@ class SimConfig:
 
 @dataclass(frozen=True)
 class InitialState:
-    """Where a run starts: a phase name and its continuous state (see :mod:`trajlib.phases`)."""
+    """Where a run starts: a phase name and its continuous state (see :mod:`trajlib.sim.phases`)."""
 
     phase: str
     x: tuple
@@ -244,163 +241,6 @@ def _failure(contact: str, x, u, params: HopperParams, lim: FailureLimits) -> st
 
 
 # --- the record -----------------------------------------------------------------------
-
-
-@dataclass
-class SimRecord:
-    """Everything a run produced.
-
-    Attributes
-    ----------
-    t : ndarray, shape (n,)
-        Row times, s. Around a contact change there are two rows at the event time: the
-        state before the reset (old phase) and after it (new phase).
-    phase : ndarray of int, shape (n,)
-        Phase code per row (:data:`trajlib.phases.PHASE_CODES`).
-    state : ndarray, shape (n, 8)
-        Continuous state per row, in its phase's layout (stance rows padded with 0).
-    u : ndarray, shape (n, 2)
-        Input [F_act (N), τ (N·m)] applied over the step that starts at the row,
-        actuator noise included.
-    events : list of dict
-        ``kind``, ``t``, ``row`` (first row of the new phase, or the row before a
-        marker), ``state`` (located state before the reset, length 8) and the numbers
-        the controller returned.
-    failure : dict or None
-        ``reason`` (one of :data:`FAILURE_REASONS`), ``t`` and ``phase``.
-    meta : dict
-        Parameters, configuration, noise, seed, controller summary, wall time.
-    measured_gamma : ndarray, shape (n,), optional
-        The leg angle as the controller read it (measurement noise included), rad; NaN on
-        the located event rows, which are never measured.
-    """
-
-    t: np.ndarray
-    phase: np.ndarray
-    state: np.ndarray
-    u: np.ndarray
-    events: list
-    failure: dict | None
-    meta: dict
-    measured_gamma: np.ndarray | None = None
-
-    @property
-    def params(self) -> HopperParams:
-        return HopperParams(**self.meta["params"])
-
-    @property
-    def hops(self) -> int:
-        return sum(1 for e in self.events if e["kind"] == "liftoff")
-
-    def events_of(self, kind: str) -> list:
-        return [e for e in self.events if e["kind"] == kind]
-
-    @property
-    def stance(self) -> np.ndarray:
-        """Which rows are in contact (the two stance phases), bool."""
-        return self.phase >= PHASE_CODES["loading"]
-
-    def channels(self) -> dict[str, np.ndarray]:
-        """Every channel per row; see :func:`record_channels`."""
-        return record_channels(self)
-
-    def save(self, path) -> Path:
-        """Write an NPZ file (schema :data:`RECORD_SCHEMA_VERSION`)."""
-        path = Path(path)
-        keys = sorted({k for e in self.events for k in e} - {"kind", "state"})
-        ev = {f"event_{k}": np.array([float(e.get(k, np.nan)) for e in self.events]) for k in keys}
-        np.savez_compressed(
-            path,
-            schema_version=np.array(RECORD_SCHEMA_VERSION),
-            t=self.t,
-            phase=self.phase,
-            state=self.state,
-            u=self.u,
-            event_kind=np.array([e["kind"] for e in self.events], dtype="U16"),
-            event_state=np.array([e["state"] for e in self.events]).reshape(-1, FLIGHT_DIM),
-            failure=np.array(json.dumps(self.failure)),
-            meta=np.array(json.dumps(self.meta)),
-            **({} if self.measured_gamma is None else {"measured_gamma": self.measured_gamma}),
-            **ev,
-        )
-        return path
-
-    @classmethod
-    def load(cls, path) -> SimRecord:
-        """Read a file written by :meth:`save`."""
-        with np.load(Path(path), allow_pickle=False) as z:
-            version = int(z["schema_version"])
-            if version != RECORD_SCHEMA_VERSION:
-                raise ParameterError(
-                    "schema_version", version, f"is expected to be {RECORD_SCHEMA_VERSION}"
-                )
-            keys = [
-                k[6:]
-                for k in z.files
-                if k.startswith("event_") and k not in ("event_kind", "event_state")
-            ]
-            events = []
-            for i, kind in enumerate(z["event_kind"]):
-                e = {"kind": str(kind), "state": z["event_state"][i].tolist()}
-                for k in keys:
-                    v = float(z[f"event_{k}"][i])
-                    if not math.isnan(v):
-                        e[k] = int(v) if k == "row" else v
-                events.append(e)
-            return cls(
-                z["t"],
-                z["phase"],
-                z["state"],
-                z["u"],
-                events,
-                json.loads(str(z["failure"])),
-                json.loads(str(z["meta"])),
-                z["measured_gamma"] if "measured_gamma" in z.files else None,
-            )
-
-
-def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
-    """Named channels per row, computed in one vectorised pass.
-
-    Returns
-    -------
-    dict
-        ``t`` (s), ``stance`` (bool), ``x``, ``y`` (m), ``dx``, ``dy`` (m/s), ``l`` (m),
-        ``dl`` (m/s), ``ddl`` (m/s², 0 in flight), ``gamma`` (rad), ``dgamma`` (rad/s),
-        ``ddgamma`` (rad/s²), ``psi`` (rad), ``dpsi`` (rad/s), ``tau`` (N·m), ``F_act``
-        (N), ``F`` (total leg force, N, 0 in flight), ``grf_n``, ``grf_t`` (ground
-        force, N, 0 in flight), ``x_foot`` (m, NaN in flight).
-    """
-    p = rec.params
-    S, u = rec.state.T, rec.u.T
-    st = rec.stance
-    out = {"t": rec.t, "stance": st}
-    with np.errstate(all="ignore"):  # flight rows are not stance states; masked below
-        sd = stance_rhs(S[:4], u, p)
-        F, N, T = stance_forces(S[:7], u, p)
-    l = np.where(st, S[0], p.l0)
-    gam = np.where(st, S[1], S[4])
-    dl = np.where(st, S[2], 0.0)
-    dgam = np.where(st, S[3], S[5])
-    s, c = np.sin(gam), np.cos(gam)
-    xf = np.where(st, S[6], np.nan)
-    out["x"] = np.where(st, S[6] - l * s, S[0])
-    out["y"] = np.where(st, l * c, S[1])
-    out["dx"] = np.where(st, -dl * s - l * dgam * c, S[2])
-    out["dy"] = np.where(st, dl * c - l * dgam * s, S[3])
-    out["l"], out["dl"] = l, dl
-    out["ddl"] = np.where(st, sd[2], 0.0)
-    out["gamma"], out["dgamma"] = gam, dgam
-    out["ddgamma"] = np.where(st, sd[3], u[1] / p.J_leg)
-    out["psi"] = np.where(st, S[4], S[6])
-    out["dpsi"] = np.where(st, S[5], S[7])
-    out["tau"], out["F_act"] = u[1], np.where(st, u[0], 0.0)
-    out["F"] = np.where(st, F, 0.0)
-    out["grf_n"], out["grf_t"] = np.where(st, N, 0.0), np.where(st, T, 0.0)
-    out["x_foot"] = xf
-    return out
-
-
 # --- the run --------------------------------------------------------------------------
 
 
@@ -416,7 +256,7 @@ def _enter(phase, table, x, u, t, params, events, row, pad, entering: bool):
     never fire: e.g. at touchdown the damper alone (c·|l̇| ≈ 2.5 N at the defaults) can
     already hold the normal force above N_on, and the liftoff test would never be armed.
     So every marker is checked on ``entering`` a phase, and the input-driven ones
-    (:class:`trajlib.phases.Guard`) at every step, since a new input can carry them past
+    (:class:`trajlib.sim.phases.Guard`) at every step, since a new input can carry them past
     their level between steps.
     """
     for _ in table:  # a chain of markers is at most as long as the table
@@ -507,7 +347,7 @@ def simulate(
     config = config or SimConfig()
     noise = noise or NoiseModel().scaled(0.0)
     if initial is None:
-        from .boundary import nominal_touchdown
+        from ..model.boundary import nominal_touchdown
 
         gait = gait or GaitTarget()
         initial = apex_state(gait.apex, gait.dx, nominal_touchdown(params, gait).gamma)

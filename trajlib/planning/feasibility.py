@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import ParameterError
+from ..model.errors import ParameterError
 from .trajectory import Trajectory
 
 __all__ = [

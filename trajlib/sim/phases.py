@@ -8,9 +8,9 @@ Continuous states (tuples, or arrays with time on the trailing axis)::
 Inputs u = [F_act, τ]: actuator leg force beyond spring and damper (N) and hip torque (N·m).
 
 Flight: ballistic CoM, leg held at l0, J_leg γ̈ = τ, I_b ψ̈ = −τ (as
-:func:`trajlib.dynamics.flight_rhs`). Stance: foot pinned at ``x_foot``, massless leg, leg force
-k(l0 − l) − c l̇ + F_act (as :func:`trajlib.dynamics.stance_rhs`), and the body again
-I_b ψ̈ = −τ.
+:func:`trajlib.model.dynamics.flight_rhs`). Stance: foot pinned at ``x_foot``, massless
+leg, leg force k(l0 − l) − c l̇ + F_act (as :func:`trajlib.model.dynamics.stance_rhs`),
+and the body again I_b ψ̈ = −τ.
 
 Four phases, two per contact state, so that every guard is a stateless function of (x, u):
 
@@ -43,10 +43,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .coords import cartesian_to_polar, polar_to_cartesian
-from .dynamics import passive_leg_force
-from .flatness import stance_accelerations
-from .params import HopperParams, check_positive
+from ..model.coords import cartesian_to_polar, polar_to_cartesian
+from ..model.dynamics import passive_leg_force
+from ..model.flatness import stance_accelerations
+from ..model.params import HopperParams, check_positive
 
 __all__ = [
     "FLIGHT_DIM",
@@ -94,7 +94,7 @@ class ContactModel:
         on = check_positive("contact.normal_on", self.normal_on)
         off = check_positive("contact.normal_off", self.normal_off)
         if not off < on:
-            from .errors import ParameterError
+            from ..model.errors import ParameterError
 
             raise ParameterError("contact.normal_off", off, f"must be < normal_on = {on}")
         object.__setattr__(self, "normal_on", on)
@@ -103,8 +103,8 @@ class ContactModel:
 
 # --- dynamics ---------------------------------------------------------------------------
 # flight_derivative, stance_derivative and stance_forces are the scalar fast path of the
-# per-step RK4 loop; they restate trajlib.dynamics.flight_rhs / stance_rhs and
-# trajlib.flatness.ground_reaction, which build arrays and cost far more on Python floats
+# per-step RK4 loop; they restate trajlib.model.dynamics.flight_rhs / stance_rhs and
+# trajlib.model.flatness.ground_reaction, which build arrays and cost far more on Python floats
 # (measured per call: 37 vs 0.45 µs, 18 vs 2.9 µs, 6.1 vs 1.8 µs). With the core
 # functions in the loop a noise-free 10-hop PD run took 12.9 s of CPU instead of 2.6 s;
 # ground_reaction alone adds ~10 %. The stance ones share the core's passive_leg_force and
@@ -166,7 +166,7 @@ def stance_forces(x, u, params: HopperParams):
     """Leg force and ground reaction in stance, N.
 
     The massless leg passes F along the leg and τ/l across it (as
-    :func:`trajlib.flatness.ground_reaction`).
+    :func:`trajlib.model.flatness.ground_reaction`).
 
     Returns
     -------
@@ -261,7 +261,7 @@ class Phase:
     guards : tuple of Guard
     measure : callable
         ``measure(x, params) -> list`` of the true values of
-        :data:`trajlib.noise.MEASURED_SIGNALS` (x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇).
+        :data:`trajlib.sim.noise.MEASURED_SIGNALS` (x, y, ẋ, ẏ, l, γ, l̇, γ̇, ψ, ψ̇).
     """
 
     name: str

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_bvp
 
-from .boundary import TouchdownState, flat_state_at_contact
-from .errors import ParameterError
-from .params import HopperParams, check_finite
-from .placement import flight_time
+from ..model.boundary import TouchdownState, flat_state_at_contact
+from ..model.errors import ParameterError
+from ..model.params import HopperParams, check_finite
+from ..model.placement import flight_time
 from .quintic import quintic_coefficients, quintic_costates, quintic_eval
 from .trajectory import SampledBackend, Trajectory, integrate_attitude
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import NamedTuple
 
-from ..placement import target_angle
+from ...model.placement import target_angle
 
 __all__ = ["Observation", "Controller", "RaibertPlacement"]
 

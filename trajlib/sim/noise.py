@@ -30,7 +30,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from .params import check_positive
+from ..model.params import check_positive
 
 __all__ = ["NoiseModel", "NoiseSource", "MEASURED_SIGNALS"]
 

@@ -125,7 +125,7 @@ class StanceCost:
     ``w`` is the jerk of the flat outputs (l⃛ in m/s³, γ⃛ in rad/s³) and
     W = diag(w_l, w_gamma·l0²), so both terms are in m²/s⁶ and ``w_l``, ``w_gamma`` are
     dimensionless. ``e`` is the squared actuator effort per unit mass, m²/s⁴ (see
-    :func:`trajlib.flatness.effort`).
+    :func:`trajlib.model.flatness.effort`).
 
     Attributes
     ----------
@@ -135,7 +135,7 @@ class StanceCost:
         Effort weight, 1/s² (so ρ_u·e is in m²/s⁶). 0 is the paper's pure minimum jerk.
     rho_t : float or None
         Running time cost, m²/s⁶. ``None`` means the default of
-        :func:`trajlib.bvp.default_rho_t` (−dJ*/dT of the pure min-jerk nominal stance at
+        :func:`trajlib.planning.bvp.default_rho_t` (−dJ*/dT of the pure min-jerk nominal stance at
         T_nom). Only used with a free final time.
     """
 

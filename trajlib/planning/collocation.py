@@ -3,7 +3,7 @@
 The stance Hamiltonian system is analytic on a short interval, so a single global
 polynomial converges spectrally: 17–33 Chebyshev–Gauss–Lobatto nodes reach residuals far
 below solve_bvp's at a fraction of its cost (see bench/bench_solver.py). This module is
-generic; :mod:`trajlib.bvp` supplies the stance system.
+generic; :mod:`trajlib.planning.bvp` supplies the stance system.
 
 Formulation, in normalised time s ∈ [0, 1] with unknown nodal values Z (n × (N+1)) and,
 for a free final time, the duration T:
@@ -34,7 +34,7 @@ import numpy as np
 import scipy.linalg
 from threadpoolctl import ThreadpoolController
 
-from .errors import SolveTimeout
+from ..model.errors import SolveTimeout
 
 _log = logging.getLogger(__name__)
 __all__ = [

@@ -1,6 +1,6 @@
 """Metrics of simulated runs: jerk, jumps, effort, tracking, run totals, apex return map.
 
-All functions take a :class:`trajlib.simulate.SimRecord` and work on its arrays.
+All functions take a :class:`trajlib.sim.record.SimRecord` and work on its arrays.
 
 Leg-angle jerk is the paper's second-order central difference of the simulated γ,
 
@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .params import GaitTarget, HopperParams
+from ..model.params import GaitTarget, HopperParams
 from .simulate import InitialState, SimConfig, SimRecord, apex_state, simulate
 
 __all__ = [

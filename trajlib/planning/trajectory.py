@@ -13,7 +13,7 @@ backends exist:
     the service returns.
 
 Everything else (inputs, forces, ground reaction) is derived from the flat outputs by
-:mod:`trajlib.flatness`, so all backends agree on the physics.
+:mod:`trajlib.model.flatness`, so all backends agree on the physics.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from typing import Protocol
 
 import numpy as np
 
-from .errors import ExtrapolationError, ParameterError
-from .flatness import actuator_force, ground_reaction, phase_input_rate, phase_inputs
-from .params import HopperParams, check_positive
+from ..model.errors import ExtrapolationError, ParameterError
+from ..model.flatness import actuator_force, ground_reaction, phase_input_rate, phase_inputs
+from ..model.params import HopperParams, check_positive
 from .quintic import quintic_coefficients, quintic_eval
 
 __all__ = [

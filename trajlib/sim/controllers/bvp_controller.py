@@ -1,5 +1,9 @@
 """Online minimum-jerk controller (paper Sec. III): re-plan at every contact change.
 
+(About 580 lines, over the house limit of 500: it is one controller's state machine, plan
+at each contact change and track in between. The tracking half moves to a module of its
+own when a second plan-following controller shares it.)
+
 At touchdown it solves the stance BVP (:func:`trajlib.solve_stance`) from the *measured*
 touchdown state; at liftoff (and at a start in flight) it plans the flight leg swing in
 closed form from the measured state. In between it applies the plan:
@@ -65,8 +69,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..boundary import StanceBoundary, TouchdownState, flat_state_at_contact, stance_boundary
-from ..bvp import (
+from ...model.boundary import StanceBoundary, TouchdownState, flat_state_at_contact, stance_boundary
+from ...model.dynamics import passive_leg_force
+from ...model.errors import ParameterError
+from ...model.params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
+from ...model.placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time
+from ...planning.bvp import (
     SolverOptions,
     StanceProblem,
     StanceSolution,
@@ -74,13 +82,9 @@ from ..bvp import (
     optimal_free_time,
     solve_stance,
 )
-from ..dynamics import passive_leg_force
-from ..errors import ParameterError
-from ..feasibility import feasibility
-from ..flight import flight_quintic
-from ..params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
-from ..placement import FOOT_PLACEMENT_GAIN, apex_vertical_speed, flight_time
-from ..quintic import quintic_eval
+from ...planning.feasibility import feasibility
+from ...planning.flight import flight_quintic
+from ...planning.quintic import quintic_eval
 from .base import Controller, Observation, RaibertPlacement
 
 __all__ = ["FeedbackGains", "BVPControllerConfig", "BVPController", "PLAN_SAMPLES"]
@@ -323,7 +327,7 @@ class BVPController(RaibertPlacement, Controller):
         return optimal_free_time(b, problem.rho_t, problem.weights)
 
     def _fixed_time(self) -> float:
-        from ..bvp import nominal_stance_time
+        from ...planning.bvp import nominal_stance_time
 
         return self.cfg.stance_time or nominal_stance_time(self.p, self.gait)
 
@@ -470,7 +474,7 @@ class BVPController(RaibertPlacement, Controller):
         """The hip torque nearest ``tau`` admitted by the friction cone.
 
         The cone is |T| ≤ (μ − reserve)·(N − offset·m·g). The massless leg passes F along
-        itself and τ/l across (:func:`trajlib.phases.stance_forces`), so with the leg force
+        itself and τ/l across (:func:`trajlib.sim.phases.stance_forces`), so with the leg force
         fixed both ground components are affine in τ: N = F cos γ − (τ/l) sin γ,
         T = −F sin γ − (τ/l) cos γ, evaluated on the measured state; each side of the cone
         bounds τ on one side. With ``cone_admits_plan`` the admitted set is the interval

@@ -1,7 +1,7 @@
 """Raibert's three-part PD hopping controller (paper Sec. II-C), the baseline.
 
 - **Forward speed** by foot placement: at liftoff (or at the start in flight) the foot
-  target x_f = ẋ T_s/2 + k_ẋ(ẋ − ẋ_d) of :func:`trajlib.placement.foot_placement` gives the
+  target x_f = ẋ T_s/2 + k_ẋ(ẋ − ẋ_d) of :func:`trajlib.model.placement.foot_placement` gives the
   touchdown angle γ_d = asin(x_f/l0) (γ is absolute here, so the paper's "ψ −" is absent).
 - **Leg angle in flight**: τ = −k_p,f (γ − γ_d) − k_v,f γ̇.
 - **Body attitude in stance**: τ = +k_p,s (ψ − ψ_d) + k_v,s ψ̇. The sign is the paper's
@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..params import GaitTarget, HopperParams, check_finite, check_positive
+from ...model.params import GaitTarget, HopperParams, check_finite, check_positive
 from .base import Controller, Observation, RaibertPlacement
 
 __all__ = ["PDGains", "PDController", "PAPER_GAINS"]
