@@ -1,36 +1,61 @@
-"""Multilinear lookup in a stance library, returning :class:`~trajlib.Trajectory`.
+"""Boundary-exact lookup in a stance library: arrays in, arrays out, vectorised over points.
 
-The stored samples are s-derivatives on a normalised-time grid, so the lookup interpolates
-the samples (at fixed s) and the duration T separately, then rebuilds a trajectory whose
-k-th time derivative is the interpolated d^k/ds^k divided by the interpolated T^k. A point
-is only answered from a cell whose 2^d corners all converged; anything else raises.
-Every answer says whether all the cell's corners are also feasible (``records/feasible``)
-and gives the corners' smallest feasibility margins; with ``require_feasible=True`` a cell
-with an infeasible corner raises too.
+A query is answered in four steps, all NumPy over the m query points at once:
 
-Pure NumPy and vectorised over query points, so the service and the library job's
-held-out check share it. ψ is stored relative to the drift ψ0 + ψ̇0·t; the lookup adds the
-drift back for the ψ̇0 of the query.
+1. **Locate** each point's grid cell; a point outside the grid, or in a cell with a corner
+   that did not converge, is refused (no extrapolation, no NaN passed along).
+2. **Interpolate** multilinearly, at fixed normalised time s = t/T, the stored
+   s-derivatives of the flat outputs [l, γ] and the duration T (:meth:`interpolate`).
+3. **Correct the boundaries.** The corners meet their own boundary conditions, not the
+   query's (their derivatives are scaled by their own T), so the interpolant misses the
+   queried touchdown state and liftoff target. To each flat output is added the quintic
+   in s (:func:`~trajlib.library.sampling.correction_basis`) that removes the difference
+   between the query's boundary vector (in s-units, with the interpolated T) and the
+   interpolation of the corners' boundary vectors. The answer then meets the query's
+   boundary conditions to the corners' own residual (1e-16 relative in the default
+   library), so with the consistent convention F = τ = 0 at both ends; at a grid node the
+   correction is exactly zero and the stored entry comes back bitwise. A liftoff-angle
+   shift δ (γ_lo = −γ_td + δ) is applied the same way, through the liftoff target.
+4. **Derive** every other channel from the corrected flat outputs through the flatness
+   maps (:func:`trajlib.planning.trajectory.derived_channels`); ψ is integrated twice
+   from ψ'' = −(m/I_b)·u2·T² (:func:`~trajlib.library.sampling.integrate_attitude_nodes`).
+   Feasibility is re-checked on the samples served (interior samples only).
+
+The held-out error estimate of a library built with this lookup measures the corrected
+answer (the build job compares :meth:`StanceLookup.trajectories` with direct solves).
 
 Exceptions::
 
     TrajlibError
+    ├── ParameterError (ValueError)   a malformed point, time, channel or option
     └── LookupFailed (ValueError)
         ├── OutsideGridError       a query point lies outside the grid's box
         ├── UnconvergedCellError   the cell holding the point has a failed corner
-        └── InfeasibleCellError    (``require_feasible=True``) the cell has an infeasible corner
+        └── InfeasibleCellError    (``require_feasible``) the cell has an infeasible
+                                   corner, or the served samples miss a margin
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..model.errors import ParameterError, TrajlibError
-from ..planning.trajectory import Trajectory
-from .container import StanceLibrary, entry_trajectory
+from ..planning.feasibility import MARGIN_CHANNELS, extremes, margins_from_extremes
+from ..planning.trajectory import (
+    CHANNEL_UNITS,
+    CHANNELS,
+    SampledBackend,
+    Trajectory,
+    derived_channels,
+)
+from .container import StanceLibrary
+from .inputs import boundary_arrays_from_inputs
+from .sampling import correction_basis, hermite_sample, integrate_attitude_nodes
 from .schema import ERROR_CHANNELS, MARGIN_NAMES
 
 __all__ = [
@@ -40,11 +65,19 @@ __all__ = [
     "InfeasibleCellError",
     "InterpolatedSamples",
     "LookupResult",
+    "StanceAnswer",
     "StanceLookup",
     "GRID_EDGE_TOLERANCE",
+    "MAX_SAMPLES",
+    "MIN_SAMPLES",
 ]
 
 GRID_EDGE_TOLERANCE = 1e-12  # relative slack on the grid box, for round-off at the edges
+NODE_SNAP = 1e-9  # fraction of a cell within which a point is taken to be on the node
+TIME_TOLERANCE = 1e-12  # relative slack on t ∈ [0, T] for explicit times
+MIN_SAMPLES = 2  # a sample count covers both ends
+MAX_SAMPLES = 10_001  # samples per point: caps the work and the answer's size
+_FLAT = 2 * 4  # [l, γ] × d^k/ds^k, k = 0..3
 
 
 class LookupFailed(TrajlibError, ValueError):
@@ -52,20 +85,41 @@ class LookupFailed(TrajlibError, ValueError):
 
 
 class OutsideGridError(LookupFailed):
-    """A query point lies outside the library's grid (no extrapolation)."""
+    """A query point lies outside the library's grid (no extrapolation).
+
+    Attributes
+    ----------
+    axis : str
+    value : float
+    bounds : tuple of float
+    index : int
+        Position of the point in the query.
+    """
+
+    def __init__(self, message: str, axis: str, value: float, bounds, index: int):
+        super().__init__(message)
+        self.axis, self.value, self.bounds, self.index = axis, value, tuple(bounds), index
 
 
 class UnconvergedCellError(LookupFailed):
     """The grid cell holding a query point has a corner whose solve did not converge."""
 
+    def __init__(self, message: str, cell: tuple[int, ...], index: int):
+        super().__init__(message)
+        self.cell, self.index = cell, index
+
 
 class InfeasibleCellError(LookupFailed):
-    """The grid cell holding a query point has an infeasible corner (``require_feasible``)."""
+    """``require_feasible``: the cell has an infeasible corner, or the answer misses a margin."""
+
+    def __init__(self, message: str, cell: tuple[int, ...], index: int, margins: dict):
+        super().__init__(message)
+        self.cell, self.index, self.margins = cell, index, margins
 
 
 @dataclass(frozen=True)
 class InterpolatedSamples:
-    """Interpolated library samples for m query points.
+    """Multilinearly interpolated library samples for m query points (no correction).
 
     Attributes
     ----------
@@ -86,13 +140,71 @@ class InterpolatedSamples:
 
 
 @dataclass(frozen=True)
+class StanceAnswer:
+    """Boundary-exact answers at m points, as arrays.
+
+    Attributes
+    ----------
+    duration : ndarray, shape (m,)
+        Stance time T, s.
+    t : ndarray, shape (m, n)
+        Sample times from touchdown, s.
+    channels : dict of str to ndarray, shape (m, n)
+        The channels asked for (units in :data:`trajlib.CHANNEL_UNITS`).
+    cell : ndarray, shape (m, d), int
+        Lower-corner index of each point's cell.
+    feasible : ndarray, shape (m,), bool
+        Every corner of the cell is feasible and the served samples meet every margin.
+    margins : dict of str to ndarray, shape (m,)
+        Margins of the served samples (interior samples; NaN where there are none).
+    cell_margins : dict of str to ndarray, shape (m,)
+        The smallest margin over the cell's corners.
+    error : ndarray, shape (m, len(ERROR_CHANNELS))
+        The library's held-out error estimate of the cell; NaN where it has none.
+    s_nodes : ndarray, shape (N,)
+        The library's normalised-time nodes.
+    flat_nodes : ndarray, shape (m, 2, 4, N)
+        Corrected d^k/ds^k of [l, γ] at the nodes.
+    psi_nodes : ndarray, shape (m, 3, N)
+        ψ − ψ0, dψ/ds, d²ψ/ds² at the nodes (rad).
+    psi0 : ndarray, shape (m,)
+        Body angle at touchdown, rad.
+    """
+
+    duration: np.ndarray
+    t: np.ndarray
+    channels: dict[str, np.ndarray]
+    cell: np.ndarray
+    feasible: np.ndarray
+    margins: dict[str, np.ndarray]
+    cell_margins: dict[str, np.ndarray]
+    error: np.ndarray
+    s_nodes: np.ndarray
+    flat_nodes: np.ndarray
+    psi_nodes: np.ndarray
+    psi0: np.ndarray
+
+    def trajectory(self, i: int, params) -> Trajectory:
+        """Point ``i``'s answer as a :class:`~trajlib.Trajectory` (quintic Hermite on the nodes)."""
+        backend = SampledBackend(self.s_nodes, self.flat_nodes[i, :, :3], self.psi_nodes[i])
+        return Trajectory(backend, float(self.duration[i]), params, "stance", float(self.psi0[i]))
+
+    def error_estimate(self, i: int) -> dict[str, float | None]:
+        """Point ``i``'s error estimate per channel of ERROR_CHANNELS (None: no estimate)."""
+        return {
+            ch: (float(v) if np.isfinite(v) else None)
+            for ch, v in zip(ERROR_CHANNELS, self.error[i], strict=True)
+        }
+
+
+@dataclass(frozen=True)
 class LookupResult:
     """One answered query.
 
     Attributes
     ----------
     trajectory : Trajectory
-        Stance trajectory on a :class:`SampledBackend`.
+        Boundary-exact stance trajectory on a :class:`SampledBackend`.
     cell : tuple of int
         Lower-corner index of the cell.
     error_estimate : dict of str to float or None
@@ -100,11 +212,13 @@ class LookupResult:
         :data:`trajlib.library.ERROR_CHANNELS` (units in ``ERROR_UNITS``); ``None`` where
         the library has no estimate for this cell.
     feasible : bool
-        True iff every corner of the cell is feasible (``records/feasible``). The
-        interpolated trajectory itself is not re-checked.
+        Every corner of the cell is feasible (``records/feasible``) and the trajectory's
+        node samples meet every margin.
     margins : dict of str to float
         Per margin of :data:`trajlib.library.MARGIN_NAMES`, the smallest value over the
         cell's corners (units in ``records/margin_<name>``; >= 0 passes).
+    sample_margins : dict of str to float
+        The same margins of the trajectory itself, on its interior nodes.
     """
 
     trajectory: Trajectory
@@ -112,45 +226,108 @@ class LookupResult:
     error_estimate: dict[str, float | None]
     feasible: bool = True
     margins: dict[str, float] = field(default_factory=dict)
+    sample_margins: dict[str, float] = field(default_factory=dict)
+
+
+def _real(name: str, value) -> float:
+    """A finite real number (not a bool), or ParameterError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ParameterError(name, value, "must be a finite real number")
+    try:
+        x = float(value)
+    except (OverflowError, ValueError):
+        raise ParameterError(name, value, "must be a finite real number") from None
+    if not math.isfinite(x):
+        raise ParameterError(name, value, "must be a finite real number")
+    return x
+
+
+def _real_array(name: str, value) -> np.ndarray:
+    """A float array of finite values, or ParameterError naming ``name``."""
+    if isinstance(value, np.ndarray) and value.dtype == np.float64:
+        if not np.isfinite(value).all():
+            raise ParameterError(name, value, "must be finite real numbers")
+        return value
+    if type(value) is float:
+        if not math.isfinite(value):
+            raise ParameterError(name, value, "must be a finite real number")
+        return np.asarray(value)
+    if isinstance(value, numbers.Real | bool) or value is None:
+        return np.asarray(_real(name, value))
+    try:
+        arr = np.asarray(value)
+    except (OverflowError, ValueError, TypeError):
+        raise ParameterError(name, value, "must be finite real numbers") from None
+    if arr.dtype.kind not in "iuf" or arr.dtype.kind == "b":
+        if arr.dtype == object:
+            flat = [_real(name, v) for v in arr.ravel()]
+            arr = np.asarray(flat, dtype=float).reshape(arr.shape)
+        else:
+            raise ParameterError(name, value, "must be finite real numbers")
+    try:
+        arr = arr.astype(float)
+    except OverflowError:
+        raise ParameterError(name, value, "must be finite real numbers") from None
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(name, value, "must be finite real numbers")
+    return arr
 
 
 class StanceLookup:
-    """Multilinear interpolation over a :class:`StanceLibrary`.
+    """Boundary-exact interpolation over a :class:`StanceLibrary`.
 
     Parameters
     ----------
     library : StanceLibrary
     require_feasible : bool
-        Refuse (:class:`InfeasibleCellError`) points whose cell has an infeasible corner,
-        instead of answering with ``feasible=False``.
+        Refuse (:class:`InfeasibleCellError`) points whose cell has an infeasible corner
+        or whose answer misses a margin, instead of answering with ``feasible=False``.
 
     Examples
     --------
     >>> look = StanceLookup(read_library("stance.h5"))            # doctest: +SKIP
     >>> r = look.query({"gamma": 0.09, "dx": 0.4, "dl": -2.45})   # doctest: +SKIP
     >>> r.trajectory.evaluate([0.0, 0.1], ("F",))                  # doctest: +SKIP
+    >>> a = look.answer(points, samples=101)                      # m points at once
     """
 
     def __init__(self, library: StanceLibrary, *, require_feasible: bool = False):
         self.library = library
         self.require_feasible = bool(require_feasible)
         self.names = library.axis_names
+        self.params = library.params
         self._axes = [a.values for a in library.axes]
         self._lo = np.array([a[0] for a in self._axes])
         self._hi = np.array([a[-1] for a in self._axes])
+        self._slack = GRID_EDGE_TOLERANCE * np.maximum(np.abs(self._lo), np.abs(self._hi))
+        # Uniform axes (the usual start/stop/count spec) locate a cell by one division.
+        self._step = np.array([(a[-1] - a[0]) / (a.size - 1) for a in self._axes])
+        self._last_cell = np.array([a.size - 2 for a in self._axes])
+        self._uniform = all(
+            np.allclose(
+                a,
+                a[0] + self._step[j] * np.arange(a.size),
+                rtol=0,
+                atol=1e-14 * max(1.0, abs(a).max()),
+            )
+            for j, a in enumerate(self._axes)
+        )
+        shape = library.shape
         d = len(self._axes)
         # Corner offsets of a d-cube, (2^d, d), in C order of the corners.
         self._offsets = np.array(np.unravel_index(np.arange(2**d), (2,) * d)).T
+        self._strides = np.array([math.prod(shape[j + 1 :]) for j in range(d)], dtype=np.intp)
+        self._corner_rows = self._offsets @ self._strides
         # A cell is usable iff all its corners converged, feasible iff all are feasible.
-        cshape = tuple(n - 1 for n in library.shape)
-        corner_views = [
-            tuple(slice(o, o + n - 1) for o, n in zip(off, library.shape, strict=True))
+        cshape = tuple(n - 1 for n in shape)
+        views = [
+            tuple(slice(o, o + n - 1) for o, n in zip(off, shape, strict=True))
             for off in self._offsets
         ]
         self.cell_ok = np.ones(cshape, dtype=bool)
         self.cell_feasible = np.ones(cshape, dtype=bool)
         margins = {m: np.full(cshape, np.inf) for m in MARGIN_NAMES}
-        for view in corner_views:
+        for view in views:
             self.cell_ok &= library.converged[view]
             self.cell_feasible &= library.feasible[view]
             for m in MARGIN_NAMES:
@@ -160,6 +337,41 @@ class StanceLookup:
         self._flat = np.nan_to_num(library.flat)  # NaNs only at failed entries, never weighted
         self._psi = np.nan_to_num(library.psi)
         self._T = np.nan_to_num(library.duration)
+        self._convention = library.convention
+        self._attitude = bool(library.grid_spec.get("problem", {}).get("attitude", False))
+        self._constants = {k: float(v) for k, v in library.constants.items()}
+        self.s = np.asarray(library.s, dtype=float)
+        self._h = np.diff(self.s)
+        self._basis = correction_basis(self.s).reshape(6, 4 * self.s.size)
+        # One row per entry: [T | flat (2*4*N) | psi (3*N) | d3psi/ds3 (N) | the entry's own
+        # boundary vectors in s-units, (start, end) x (value, d/ds, d2/ds2) x (l, gamma)],
+        # so that a query is one gather and one product.
+        n = int(np.prod(shape))
+        N = self.s.size
+        nodes = np.stack(np.meshgrid(*self._axes, indexing="ij"), axis=-1).reshape(-1, d)
+        T = self._T.reshape(n)
+        flat = self._flat.reshape(n, 2, 4, N)
+        with np.errstate(all="ignore"):  # failed entries are zeros; their rows are never used
+            own = np.nan_to_num(self._targets(nodes, T, 0.0))
+            d_t = np.moveaxis(flat / T[:, None, None, None] ** np.arange(4)[:, None], 0, 2)
+            rate = derived_channels("stance", d_t, 0.0, 0.0, self.params, ("dddpsi",))
+            dddpsi_s = np.nan_to_num(rate["dddpsi"] * (T**3)[:, None])
+        self._rows = np.ascontiguousarray(
+            np.concatenate(
+                [
+                    T.reshape(n, 1),
+                    flat.reshape(n, -1),
+                    self._psi.reshape(n, -1),
+                    dddpsi_s,
+                    own.reshape(n, -1),
+                ],
+                axis=1,
+            )
+        )
+        self._cols = np.cumsum([0, 1, _FLAT * N, 3 * N, N, 12])
+        self._error = (
+            None if library.heldout is None else np.asarray(library.heldout.cell_error, float)
+        )
 
     # --- points ---------------------------------------------------------------------------
 
@@ -171,6 +383,11 @@ class StanceLookup:
         points : mapping, array_like of shape (d,) or (m, d), or sequence of mappings
             A mapping must name exactly the library's axes (values may be arrays of
             one shape).
+
+        Raises
+        ------
+        ParameterError
+            Naming the axis (or ``points``) of a value that is not a finite real number.
         """
         if isinstance(points, Mapping):
             unknown = sorted(set(points) - set(self.names))
@@ -179,18 +396,16 @@ class StanceLookup:
                 raise ParameterError(
                     "point", dict(points), f"must name exactly the axes {self.names}"
                 )
-            cols = np.broadcast_arrays(*(np.asarray(points[n], dtype=float) for n in self.names))
+            cols = np.broadcast_arrays(*(_real_array(n, points[n]) for n in self.names))
             arr = np.stack([c.ravel() for c in cols], axis=-1)
         elif isinstance(points, Sequence) and points and isinstance(points[0], Mapping):
             arr = np.concatenate([self.as_points(p) for p in points])
         else:
-            arr = np.atleast_2d(np.asarray(points, dtype=float))
-        if arr.ndim != 2 or arr.shape[1] != len(self.names):
+            arr = np.atleast_2d(_real_array("points", points))
+        if arr.ndim != 2 or arr.shape[1] != len(self.names) or arr.shape[0] == 0:
             raise ParameterError(
-                "points", arr.shape, f"is expected to have shape (m, {len(self.names)})"
+                "points", arr.shape, f"is expected to have shape (m, {len(self.names)}), m >= 1"
             )
-        if not np.all(np.isfinite(arr)):
-            raise ParameterError("points", arr, "must be finite")
         return arr
 
     def locate(self, points) -> tuple[np.ndarray, np.ndarray]:
@@ -201,14 +416,25 @@ class StanceLookup:
         OutsideGridError
         """
         x = self.as_points(points)
-        slack = GRID_EDGE_TOLERANCE * np.maximum(np.abs(self._lo), np.abs(self._hi))
-        out = (x < self._lo - slack) | (x > self._hi + slack)
+        out = (x < self._lo - self._slack) | (x > self._hi + self._slack)
         if np.any(out):
             i, j = np.argwhere(out)[0]
+            bounds = (float(self._lo[j]), float(self._hi[j]))
             raise OutsideGridError(
                 f"`{self.names[j]}` = {x[i, j]!r} lies outside the library's grid "
-                f"[{self._lo[j]!r}, {self._hi[j]!r}]."
+                f"[{bounds[0]!r}, {bounds[1]!r}].",
+                self.names[j],
+                float(x[i, j]),
+                bounds,
+                int(i),
             )
+        if self._uniform:
+            pos = (x - self._lo) / self._step
+            node = np.rint(pos)  # a point on a node (to round-off) gets that node exactly
+            pos = np.where(np.abs(pos - node) < NODE_SNAP, node, pos)
+            cell = np.minimum(np.maximum(pos.astype(np.intp), 0), self._last_cell)
+            frac = np.minimum(np.maximum(pos - cell, 0.0), 1.0)
+            return cell, frac
         cell = np.empty(x.shape, dtype=np.intp)
         frac = np.empty(x.shape)
         for j, ax in enumerate(self._axes):
@@ -217,28 +443,21 @@ class StanceLookup:
             frac[:, j] = np.clip((x[:, j] - ax[c]) / (ax[c + 1] - ax[c]), 0.0, 1.0)
         return cell, frac
 
-    # --- interpolation --------------------------------------------------------------------
-
-    def interpolate(self, points) -> InterpolatedSamples:
-        """Interpolated samples at m points, vectorised.
-
-        Raises
-        ------
-        OutsideGridError, UnconvergedCellError
-        InfeasibleCellError
-            With ``require_feasible=True``.
-        """
-        cell, frac = self.locate(points)
-        bad = ~self.cell_ok[tuple(cell.T)]
+    def _check_cells(self, x: np.ndarray, cell: np.ndarray) -> None:
+        idx = tuple(cell.T)
+        bad = ~self.cell_ok[idx]
         if np.any(bad):
             i = int(np.flatnonzero(bad)[0])
+            c = tuple(int(k) for k in cell[i])
             raise UnconvergedCellError(
-                f"the grid cell {tuple(int(c) for c in cell[i])} holding the point "
-                f"{dict(zip(self.names, self.as_points(points)[i].tolist(), strict=True))} has a "
-                "corner whose solve did not converge; the library cannot answer there."
+                f"the grid cell {c} holding the point "
+                f"{dict(zip(self.names, x[i].tolist(), strict=True))} has a "
+                "corner whose solve did not converge; the library cannot answer there.",
+                c,
+                i,
             )
         if self.require_feasible:
-            infeasible = ~self.cell_feasible[tuple(cell.T)]
+            infeasible = ~self.cell_feasible[idx]
             if np.any(infeasible):
                 i = int(np.flatnonzero(infeasible)[0])
                 c = tuple(int(k) for k in cell[i])
@@ -246,40 +465,242 @@ class StanceLookup:
                 failing = {m: v for m, v in low.items() if not v >= 0}
                 raise InfeasibleCellError(
                     f"the grid cell {c} holding the point "
-                    f"{dict(zip(self.names, self.as_points(points)[i].tolist(), strict=True))} "
+                    f"{dict(zip(self.names, x[i].tolist(), strict=True))} "
                     f"has an infeasible corner (smallest margins {failing}); "
-                    "require_feasible is set."
+                    "require_feasible is set.",
+                    c,
+                    i,
+                    failing,
                 )
-        corners = cell[:, None, :] + self._offsets[None, :, :]  # (m, 2^d, d)
-        w = np.prod(
-            np.where(self._offsets[None] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), axis=2
-        )
-        idx = tuple(np.moveaxis(corners, 2, 0))  # d arrays of shape (m, 2^d)
-        T = np.einsum("mc,mc->m", w, self._T[idx])
-        flat = np.einsum("mc,mc...->m...", w, self._flat[idx])
-        psi = np.einsum("mc,mc...->m...", w, self._psi[idx])
+
+    def _weights(self, cell: np.ndarray, frac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Corner weights (m, 2^d) and corner entry indices (m, 2^d), C order."""
+        w = np.prod(np.where(self._offsets[None] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), 2)
+        rows = (cell @ self._strides)[:, None] + self._corner_rows[None, :]
+        return w, rows
+
+    # --- interpolation --------------------------------------------------------------------
+
+    def interpolate(self, points) -> InterpolatedSamples:
+        """Multilinearly interpolated samples at m points (step 2 only, no correction).
+
+        Raises
+        ------
+        OutsideGridError, UnconvergedCellError
+        InfeasibleCellError
+            With ``require_feasible=True``.
+        """
+        x = self.as_points(points)
+        cell, frac = self.locate(x)
+        self._check_cells(x, cell)
+        w, rows = self._weights(cell, frac)
+        n = self._rows.shape[0]
+        N = self.s.size
+        T = np.einsum("mc,mc->m", w, self._T.reshape(n)[rows])
+        flat = np.einsum("mc,mc...->m...", w, self._flat.reshape(n, 2, 4, N)[rows])
+        psi = np.einsum("mc,mc...->m...", w, self._psi.reshape(n, 3, N)[rows])
         return InterpolatedSamples(T, flat, psi, cell)
 
-    def _dpsi0(self, point_row: np.ndarray, dpsi0: float | None) -> float:
+    def _inputs(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray | float] = dict(self._constants)
+        out.update({name: x[:, j] for j, name in enumerate(self.names)})
+        return out
+
+    def _targets(self, x: np.ndarray, T: np.ndarray, liftoff_shift) -> np.ndarray:
+        """Boundary vectors in s-units, shape (m, 2 ends, 3 orders, 2 outputs)."""
+        start, end = boundary_arrays_from_inputs(
+            self._inputs(x), self.params, self._convention, liftoff_shift
+        )
+        both = np.stack([start, end]).reshape(2, 3, 2, -1)  # end × order × output × m
+        scale = T[None, None, None, :] ** np.arange(3)[None, :, None, None]
+        return np.moveaxis(both * scale, -1, 0)
+
+    def _dpsi0(self, x: np.ndarray, dpsi0) -> np.ndarray:
+        m = x.shape[0]
         if "dpsi0" in self.names:
-            value = float(point_row[self.names.index("dpsi0")])
-            if dpsi0 is not None and dpsi0 != value:
+            value = x[:, self.names.index("dpsi0")]
+            if dpsi0 is not None and np.any(_real_array("dpsi0", dpsi0) != value):
                 raise ParameterError(
                     "dpsi0", dpsi0, "is an axis of this library; give it in the point"
                 )
             return value
-        stored = float(self.library.constants.get("dpsi0", 0.0))
+        stored = self._constants.get("dpsi0", 0.0)
         if dpsi0 is None:
-            return stored
-        if self.library.grid_spec.get("problem", {}).get("attitude", False) and dpsi0 != stored:
+            return np.full(m, stored)
+        value = np.broadcast_to(_real_array("dpsi0", dpsi0), (m,)).astype(float)
+        if self._attitude and np.any(value != stored):
             # With attitude targets the solution depends on ψ̇0; only the stored one is valid.
             raise ParameterError("dpsi0", dpsi0, f"must equal the library's constant {stored}")
-        return float(dpsi0)
+        return value
+
+    def _per_point(self, name: str, value, m: int) -> np.ndarray:
+        arr = _real_array(name, value)
+        try:
+            return np.broadcast_to(arr, (m,)).astype(float)
+        except ValueError:
+            raise ParameterError(
+                name, arr.shape, f"must be a scalar or have shape ({m},)"
+            ) from None
+
+    def _sample_s(self, T: np.ndarray, samples, times) -> np.ndarray | None:
+        """Normalised sample times (m, n); None for the library's own nodes."""
+        if times is not None:
+            if samples is not None:
+                raise ParameterError("times", times, "cannot be given together with `samples`")
+            t = _real_array("times", times)
+            if t.ndim != 1 or not MIN_SAMPLES - 1 <= t.size <= MAX_SAMPLES:
+                raise ParameterError(
+                    "times", t.shape, f"must be a list of 1 to {MAX_SAMPLES} times, s"
+                )
+            s = t[None, :] / T[:, None]
+            bad = (s < -TIME_TOLERANCE) | (s > 1 + TIME_TOLERANCE)
+            if np.any(bad):
+                i, j = np.argwhere(bad)[0]
+                raise ParameterError(
+                    "times", float(t[j]), f"must lie in [0, T = {T[i]!r}] s (point {int(i)})"
+                )
+            return np.clip(s, 0.0, 1.0)
+        if samples is None:
+            return None
+        if isinstance(samples, bool) or not isinstance(samples, numbers.Integral):
+            raise ParameterError("samples", samples, "must be an integer")
+        if not MIN_SAMPLES <= int(samples) <= MAX_SAMPLES:
+            raise ParameterError("samples", samples, f"must lie in [{MIN_SAMPLES}, {MAX_SAMPLES}]")
+        if int(samples) == self.s.size and np.array_equal(
+            self.s, np.linspace(0.0, 1.0, self.s.size)
+        ):
+            return None
+        return np.broadcast_to(np.linspace(0.0, 1.0, int(samples)), (T.size, int(samples)))
+
+    def answer(
+        self,
+        points,
+        *,
+        samples: int | None = None,
+        times=None,
+        channels=None,
+        psi0=0.0,
+        dpsi0=None,
+        liftoff_shift=0.0,
+    ) -> StanceAnswer:
+        """Boundary-exact answers at m points, vectorised (steps 1–4 of the module docstring).
+
+        Parameters
+        ----------
+        points : see :meth:`as_points`
+        samples : int, optional
+            Uniform samples over [0, T] per point, ends included; default the library's
+            own nodes (N, usually 101), which are served exactly.
+        times : array_like, shape (n,), optional
+            Explicit sample times from touchdown, s, each in [0, T] of every point.
+        channels : sequence of str, optional
+            Default every channel of :data:`trajlib.CHANNELS`.
+        psi0 : float or array_like, shape (m,)
+            Body angle at touchdown, rad.
+        dpsi0 : float or array_like, shape (m,), optional
+            Body rate at touchdown, rad/s; default the library's (axis value or constant).
+        liftoff_shift : float or array_like, shape (m,)
+            δ in the liftoff angle γ_lo = −γ_td + δ, rad.
+
+        Raises
+        ------
+        ParameterError, OutsideGridError, UnconvergedCellError
+        InfeasibleCellError
+            With ``require_feasible=True``.
+        """
+        names = CHANNELS if channels is None else tuple(channels)
+        unknown = [c for c in names if c not in CHANNEL_UNITS]
+        if unknown or not names:
+            raise ParameterError("channels", list(names), f"must be among {CHANNELS}")
+        x = self.as_points(points)
+        m = x.shape[0]
+        psi0 = self._per_point("psi0", psi0, m)
+        shift = self._per_point("liftoff_shift", liftoff_shift, m)
+        dpsi0 = self._dpsi0(x, dpsi0)
+        cell, frac = self.locate(x)
+        self._check_cells(x, cell)
+        # Step 2: one gather and one product for T, the flat samples and the corners' own
+        # boundary vectors.
+        w, rows = self._weights(cell, frac)
+        R = np.matmul(w[:, None, :], self._rows[rows])[:, 0]
+        N = self.s.size
+        c = self._cols
+        T = R[:, 0]
+        flat = R[:, c[1] : c[2]].reshape(m, 2, 4, N)
+        psi_lin = R[:, c[2] : c[3]].reshape(m, 3, N)
+        dddpsi_lin = R[:, c[3] : c[4]]
+        corners = R[:, c[4] : c[5]].reshape(m, 2, 3, 2)
+        # Step 3: the quintic that moves both ends onto the query's boundary vectors.
+        mismatch = self._targets(x, T, shift) - corners  # (m, end, order, output)
+        E = np.moveaxis(mismatch, 3, 1).reshape(m, 2, 6)  # [e0 (3), e1 (3)] per output
+        flat = flat + (E @ self._basis).reshape(m, 2, 4, N)
+        # Step 4: channels from the corrected flat outputs. The double integral of ψ'' is
+        # linear in ψ'': the interpolated stored ψ integrates the corners' mean ψ''
+        # exactly, so the quadrature only integrates what the correction and the
+        # nonlinearity add to it (zero at a node).
+        p = self.params
+        wanted = tuple(dict.fromkeys(names + MARGIN_CHANNELS + ("ddpsi", "dddpsi")))
+        powers = T[:, None] ** np.arange(4)[None, :]  # (m, 4)
+        Yn = np.moveaxis(flat / powers[:, None, :, None], 0, 2)  # (2, 4, m, N)
+        ch = derived_channels("stance", Yn, 0.0, 0.0, p, wanted)
+        f = ch["ddpsi"] * (T**2)[:, None]
+        extra_pos, extra_rate = integrate_attitude_nodes(
+            f - psi_lin[:, 2], ch["dddpsi"] * (T**3)[:, None] - dddpsi_lin, self._h, 0.0 * T
+        )
+        drift = (dpsi0 * T)[:, None]
+        pos = psi_lin[:, 0] + extra_pos + drift * self.s
+        rate = psi_lin[:, 1] + extra_rate + drift
+        psi_nodes = np.stack([pos, rate, f], axis=1)  # (m, 3, N)
+        s = self._sample_s(T, samples, times)
+        if s is None:
+            s = np.broadcast_to(self.s, (m, N))
+            ch["psi"], ch["dpsi"] = psi0[:, None] + pos, rate / T[:, None]
+        else:
+            values = np.concatenate([flat[:, :, :3], psi_nodes[:, None]], axis=1)  # (m, 3, 3, N)
+            v = hermite_sample(self.s, values, s, 3)  # (m, 3, 4, n)
+            d = np.moveaxis(v[:, :2] / powers[:, None, :, None], 0, 2)
+            psi, dpsi = psi0[:, None] + v[:, 2, 0], v[:, 2, 1] / T[:, None]
+            ch = derived_channels("stance", d, psi, dpsi, p, wanted)
+        # Feasibility of what is served, on the interior samples.
+        interior = (s > TIME_TOLERANCE) & (s < 1 - TIME_TOLERANCE)
+        margins = margins_from_extremes(extremes("stance", ch, p, interior), p)
+        idx = tuple(cell.T)
+        cell_margins = {k: self.cell_margins[k][idx] for k in MARGIN_NAMES}
+        passed = np.all([~(v < 0) for v in margins.values()], axis=0)  # NaN: unchecked
+        feasible = self.cell_feasible[idx] & passed
+        if self.require_feasible and not np.all(passed):
+            i = int(np.flatnonzero(~passed)[0])
+            c = tuple(int(k) for k in cell[i])
+            failing = {k: float(v[i]) for k, v in margins.items() if v[i] < 0}
+            raise InfeasibleCellError(
+                f"the answer at the point {dict(zip(self.names, x[i].tolist(), strict=True))} "
+                f"misses a margin on its samples ({failing}); require_feasible is set.",
+                c,
+                i,
+                failing,
+            )
+        error = (
+            np.full((m, len(ERROR_CHANNELS)), np.nan) if self._error is None else self._error[idx]
+        )
+        return StanceAnswer(
+            duration=T,
+            t=s * T[:, None],
+            channels={c: ch[c] for c in names},
+            cell=cell,
+            feasible=feasible,
+            margins=margins,
+            cell_margins=cell_margins,
+            error=error,
+            s_nodes=self.s,
+            flat_nodes=flat,
+            psi_nodes=psi_nodes,
+            psi0=psi0,
+        )
 
     def trajectories(
-        self, points, *, dpsi0: float | None = None, psi0: float = 0.0
+        self, points, *, dpsi0: float | None = None, psi0: float = 0.0, liftoff_shift=0.0
     ) -> list[Trajectory]:
-        """Stance trajectories at m points.
+        """Boundary-exact stance trajectories at m points.
 
         Parameters
         ----------
@@ -290,24 +711,13 @@ class StanceLookup:
             valid.
         psi0 : float
             Body angle at touchdown, rad.
+        liftoff_shift : float
+            δ in the liftoff angle γ_lo = −γ_td + δ, rad.
         """
-        x = self.as_points(points)
-        return self._trajectories(x, self.interpolate(x), dpsi0, psi0)
-
-    def _trajectories(self, x, smp: InterpolatedSamples, dpsi0, psi0) -> list[Trajectory]:
-        lib = self.library
-        return [
-            entry_trajectory(
-                lib.s,
-                smp.flat[i],
-                smp.psi[i],
-                float(smp.duration[i]),
-                lib.params,
-                self._dpsi0(x[i], dpsi0),
-                psi0,
-            )
-            for i in range(x.shape[0])
-        ]
+        a = self.answer(
+            points, channels=("l",), psi0=psi0, dpsi0=dpsi0, liftoff_shift=liftoff_shift
+        )
+        return [a.trajectory(i, self.params) for i in range(a.duration.size)]
 
     def feasibility(self, points) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Whether each point's cell has only feasible corners, and the corners' smallest margins.
@@ -318,56 +728,51 @@ class StanceLookup:
         margins : dict of str to ndarray, shape (m,)
             Per margin name, the minimum over the cell's corners.
         """
-        return self._cell_feasibility(self.locate(points)[0])
-
-    def _cell_feasibility(self, cell: np.ndarray):
-        idx = tuple(cell.T)
+        idx = tuple(self.locate(points)[0].T)
         return self.cell_feasible[idx], {m: self.cell_margins[m][idx] for m in MARGIN_NAMES}
 
     def error_estimate(self, points) -> list[dict[str, float | None]]:
         """The library's held-out error estimate of each point's cell (see LookupResult)."""
-        return self._cell_errors(self.locate(points)[0])
+        cell = self.locate(points)[0]
+        if self._error is None:
+            return [dict.fromkeys(ERROR_CHANNELS) for _ in cell]
+        est = self._error[tuple(cell.T)]
+        return [
+            {
+                ch: (float(v) if np.isfinite(v) else None)
+                for ch, v in zip(ERROR_CHANNELS, e, strict=True)
+            }
+            for e in est
+        ]
 
-    def _cell_errors(self, cell: np.ndarray) -> list[dict[str, float | None]]:
-        h = self.library.heldout
-        out = []
-        for c in cell:
-            if h is None:
-                out.append(dict.fromkeys(ERROR_CHANNELS))
-                continue
-            est = h.cell_error[tuple(c)]
-            out.append(
-                {
-                    ch: (float(v) if np.isfinite(v) else None)
-                    for ch, v in zip(ERROR_CHANNELS, est, strict=True)
-                }
-            )
-        return out
-
-    def query(self, point, *, dpsi0: float | None = None, psi0: float = 0.0) -> LookupResult:
-        """Trajectory and error estimate at one point.
+    def query(
+        self, point, *, dpsi0: float | None = None, psi0: float = 0.0, liftoff_shift=0.0
+    ) -> LookupResult:
+        """Boundary-exact trajectory, feasibility and error estimate at one point.
 
         Parameters
         ----------
         point : mapping or array_like, shape (d,)
-        dpsi0, psi0 : see :meth:`trajectories`
+        dpsi0, psi0, liftoff_shift : see :meth:`trajectories`
 
         Raises
         ------
         OutsideGridError, UnconvergedCellError, ParameterError
         InfeasibleCellError
-            With ``require_feasible=True``, if the cell has an infeasible corner.
+            With ``require_feasible=True``, if the cell has an infeasible corner or the
+            trajectory misses a margin on its nodes.
         """
         x = self.as_points(point)
         if x.shape[0] != 1:
             raise ParameterError("point", x.shape, "is expected to be one point")
-        smp = self.interpolate(x)  # locates the cell once, for everything below
-        traj = self._trajectories(x, smp, dpsi0, psi0)[0]
-        feasible, margins = self._cell_feasibility(smp.cell)
+        for name, value in (("psi0", psi0), ("liftoff_shift", liftoff_shift)):
+            _real(name, value)
+        a = self.answer(x, channels=("l",), psi0=psi0, dpsi0=dpsi0, liftoff_shift=liftoff_shift)
         return LookupResult(
-            traj,
-            tuple(int(c) for c in smp.cell[0]),
-            self._cell_errors(smp.cell)[0],
-            feasible=bool(feasible[0]),
-            margins={m: float(v[0]) for m, v in margins.items()},
+            a.trajectory(0, self.params),
+            tuple(int(c) for c in a.cell[0]),
+            a.error_estimate(0),
+            feasible=bool(a.feasible[0]),
+            margins={k: float(v[0]) for k, v in a.cell_margins.items()},
+            sample_margins={k: float(v[0]) for k, v in a.margins.items()},
         )

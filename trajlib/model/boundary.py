@@ -34,6 +34,7 @@ __all__ = [
     "StanceBoundary",
     "flat_state_at_contact",
     "stance_boundary",
+    "stance_boundary_arrays",
     "nominal_touchdown",
 ]
 
@@ -100,12 +101,23 @@ def flat_state_at_contact(gamma, dx, dy, params: HopperParams):
         [l0, γ, l̇, γ̇, l̈, γ̈] with l̇ = −ẋ sin γ + ẏ cos γ, l γ̇ = −(ẋ cos γ + ẏ sin γ), and
         the accelerations of the unforced stance dynamics.
     """
-    gamma, dx, dy = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (gamma, dx, dy)))
+    gamma, dx, dy = _same_shape(gamma, dx, dy)
     l = np.full_like(gamma, params.l0)
     x, y = -l * np.sin(gamma), l * np.cos(gamma)
     _, _, dl, dgam = cartesian_to_polar(x, y, dx, dy)
     ddl, ddgam = stance_accelerations(l, gamma, dl, dgam, 0.0, 0.0, params)
-    return np.stack([l, gamma, dl, dgam, ddl, ddgam])
+    out = np.empty((6,) + gamma.shape)
+    out[0], out[1], out[2], out[3], out[4], out[5] = l, gamma, dl, dgam, ddl, ddgam
+    return out
+
+
+def _same_shape(*arrays) -> list[np.ndarray]:
+    """Float arrays broadcast to one shape (without np.broadcast_arrays' cost when equal)."""
+    arrs = [np.asarray(a, dtype=float) for a in arrays]
+    shape = arrs[0].shape
+    if all(a.shape == shape for a in arrs):
+        return arrs
+    return list(np.broadcast_arrays(*arrs))
 
 
 def stance_boundary(
@@ -131,17 +143,57 @@ def stance_boundary(
         For an unknown convention.
     """
     gait = gait or GaitTarget()
+    start, end = stance_boundary_arrays(
+        touchdown.gamma, touchdown.dx, touchdown.dy, params, gait.dx, gait.apex, convention
+    )
+    return StanceBoundary(start, end, convention)
+
+
+def stance_boundary_arrays(
+    gamma,
+    dx,
+    dy,
+    params: HopperParams,
+    gait_dx,
+    gait_apex,
+    convention: str = "consistent",
+    liftoff_shift=0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`stance_boundary`: touchdown and liftoff flat states of m stances.
+
+    Parameters
+    ----------
+    gamma, dx, dy : array_like, broadcast to shape (m,) or scalars
+        Touchdown leg angle (rad) and CoM velocity (m/s, ``dy`` < 0).
+    params : HopperParams
+    gait_dx, gait_apex : array_like
+        Liftoff target speed (m/s) and apex height (m).
+    convention : {"consistent", "paper"}
+    liftoff_shift : array_like
+        δ in the liftoff angle γ_lo = −γ_td + δ, rad (0: the mirror liftoff).
+
+    Returns
+    -------
+    start, end : ndarray, shape (6,) + broadcast shape
+        [l, γ, l̇, γ̇, l̈, γ̈] at touchdown and at liftoff. Inputs are not validated here
+        (see :class:`TouchdownState`).
+    """
     if convention not in CONVENTIONS:
         raise ConventionError("convention", convention, f"must be one of {CONVENTIONS}")
-    start = flat_state_at_contact(touchdown.gamma, touchdown.dx, touchdown.dy, params)
-    gamma_lo = -touchdown.gamma
+    gamma, dx, dy, gait_dx, gait_apex, shift = _same_shape(
+        gamma, dx, dy, gait_dx, gait_apex, liftoff_shift
+    )
+    start = flat_state_at_contact(gamma, dx, dy, params)
+    gamma_lo = shift - gamma
     if convention == "paper":
-        start = np.array([params.l0, touchdown.gamma, start[2], 0.0, 0.0, 0.0])
-        end = np.array([params.l0, gamma_lo, -start[2], 0.0, 0.0, 0.0])
-        return StanceBoundary(start, end, convention)
-    dy_lo = apex_vertical_speed(gait.apex, params.l0 * np.cos(gamma_lo), params)
-    end = flat_state_at_contact(gamma_lo, gait.dx, dy_lo, params)
-    return StanceBoundary(start, end, convention)
+        dl = start[2]
+        start, end = np.zeros_like(start), np.zeros_like(start)
+        start[0], start[1], start[2] = params.l0, gamma, dl
+        end[0], end[1], end[2] = params.l0, gamma_lo, -dl
+        return start, end
+    dy_lo = apex_vertical_speed(gait_apex, params.l0 * np.cos(gamma_lo), params)
+    end = flat_state_at_contact(gamma_lo, gait_dx, dy_lo, params)
+    return start, end
 
 
 def nominal_touchdown(params: HopperParams, gait: GaitTarget | None = None) -> TouchdownState:

@@ -25,6 +25,9 @@ __all__ = [
     "FEASIBILITY_SAMPLES",
     "NORMAL_FORCE_EPS",
     "FRICTION_DEADBAND",
+    "MARGIN_CHANNELS",
+    "extremes",
+    "margins_from_extremes",
 ]
 
 FEASIBILITY_SAMPLES = 201  # uniform samples over [0, T], endpoints excluded from checks
@@ -86,27 +89,85 @@ def feasibility(traj: Trajectory, n: int = FEASIBILITY_SAMPLES) -> FeasibilityRe
     """
     p = traj.params
     t = _check_times(traj.duration, n)
-    ch = traj.evaluate(t, ("l", "F", "tau", "grf_n", "grf_t"))
-    mg = p.m * p.g
-    N, Tt = ch["grf_n"], ch["grf_t"]
-    if traj.phase == "stance":
-        loaded = N > FRICTION_DEADBAND * mg
-        ratio = float(np.max(np.abs(Tt[loaded]) / N[loaded])) if np.any(loaded) else 0.0
-        n_min = float(np.min(N))
-    else:
-        ratio, n_min = 0.0, 0.0
-    peak_F = float(np.max(np.abs(ch["F"])))
-    peak_tau = float(np.max(np.abs(ch["tau"])))
-    l_lo, l_hi = float(np.min(ch["l"])), float(np.max(ch["l"]))
-    margins = {
-        "normal_force": n_min + NORMAL_FORCE_EPS * mg,
-        "friction": p.mu - ratio,
-        "leg_force": p.F_max - peak_F,
-        "hip_torque": p.tau_max - peak_tau,
-        "leg_length": l_lo - p.l_min,
-    }
+    ch = traj.evaluate(t, MARGIN_CHANNELS)
+    ext = extremes(traj.phase, ch, p)
+    margins = margins_from_extremes(ext, p)
     ok = all(np.isfinite(v) and v >= 0 for v in margins.values())
-    return FeasibilityReport(n_min, ratio, peak_F, peak_tau, l_lo, l_hi, margins, bool(ok))
+    values = (ext[k] for k in _EXTREME_NAMES)
+    return FeasibilityReport(*(float(v) for v in values), margins, bool(ok))
+
+
+MARGIN_CHANNELS = ("l", "F", "tau", "grf_n", "grf_t")  # what the margins are computed from
+_EXTREME_NAMES = (
+    "min_normal_force",
+    "max_friction_ratio",
+    "peak_leg_force",
+    "peak_hip_torque",
+    "min_leg_length",
+    "max_leg_length",
+)
+
+
+def extremes(
+    phase: str, ch: dict[str, np.ndarray], params, mask: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """The extremes a feasibility check needs, vectorised over leading axes.
+
+    Parameters
+    ----------
+    phase : {"stance", "flight"}
+    ch : dict of str to ndarray, each shape (..., n)
+        :data:`MARGIN_CHANNELS` at the n check times (the caller leaves out the ends).
+    params : HopperParams
+    mask : ndarray of bool, shape (..., n), optional
+        Which samples count (default all); a row with none gives NaN extremes.
+
+    Returns
+    -------
+    dict of str to ndarray, shape (...)
+        The fields of :class:`FeasibilityReport` up to ``max_leg_length``.
+    """
+    p = params
+    N, Tt, l = ch["grf_n"], ch["grf_t"], ch["l"]
+    lead = np.shape(N)[:-1]
+    if mask is None:
+        mask = np.ones(np.shape(N), dtype=bool)
+
+    def lowest(x):
+        return np.min(np.where(mask, x, np.inf), axis=-1)
+
+    def highest(x):
+        return np.max(np.where(mask, x, -np.inf), axis=-1)
+
+    if phase == "stance":
+        loaded = mask & (N > FRICTION_DEADBAND * p.m * p.g)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.max(np.where(loaded, np.abs(Tt) / N, 0.0), axis=-1)
+        n_min = lowest(N)
+    else:
+        ratio, n_min = np.zeros(lead), np.zeros(lead)
+    out = {
+        "min_normal_force": n_min,
+        "max_friction_ratio": ratio,
+        "peak_leg_force": highest(np.abs(ch["F"])),
+        "peak_hip_torque": highest(np.abs(ch["tau"])),
+        "min_leg_length": lowest(l),
+        "max_leg_length": highest(l),
+    }
+    empty = ~np.any(mask, axis=-1)
+    return {k: np.where(empty, np.nan, v) for k, v in out.items()}
+
+
+def margins_from_extremes(ext: dict[str, np.ndarray], params) -> dict[str, np.ndarray]:
+    """Each check as ``limit − value`` (≥ 0 passes), in the units of :class:`FeasibilityReport`."""
+    p = params
+    return {
+        "normal_force": ext["min_normal_force"] + NORMAL_FORCE_EPS * p.m * p.g,
+        "friction": p.mu - ext["max_friction_ratio"],
+        "leg_force": p.F_max - ext["peak_leg_force"],
+        "hip_torque": p.tau_max - ext["peak_hip_torque"],
+        "leg_length": ext["min_leg_length"] - p.l_min,
+    }
 
 
 def _check_times(duration: float, n: int) -> np.ndarray:

@@ -35,6 +35,7 @@ __all__ = [
     "SampledBackend",
     "SplineBackend",
     "integrate_attitude",
+    "derived_channels",
     "DEFAULT_SAMPLES",
 ]
 
@@ -231,6 +232,51 @@ class SplineBackend:
         return self._psi(s, 1)[:, 0]
 
 
+def derived_channels(
+    phase: str, d: np.ndarray, psi: np.ndarray, dpsi: np.ndarray, params: HopperParams, names
+) -> dict[str, np.ndarray]:
+    """Every channel of :data:`CHANNEL_UNITS` from the flat outputs, through the flatness maps.
+
+    The one place where a trajectory's channels are derived, for :meth:`Trajectory.evaluate`
+    and for the library lookup's vectorised answers alike.
+
+    Parameters
+    ----------
+    phase : {"stance", "flight"}
+    d : ndarray, shape (2, 4, ...)
+        Time derivatives of [l, γ] up to jerk (m·s⁻ᵏ, rad·s⁻ᵏ), any trailing shape.
+    psi, dpsi : ndarray, trailing shape of ``d``
+        Body angle (rad) and rate (rad/s): the Liouvillian part, integrated elsewhere.
+    params : HopperParams
+    names : sequence of str
+        Channels to return, already checked against :data:`CHANNELS`.
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``names`` in order, each of the trailing shape of ``d``.
+    """
+    names = tuple(names)
+    out = dict(zip(_FLAT_NAMES, np.concatenate([d[0], d[1]]), strict=True))
+    Y = np.concatenate([d[:, 0], d[:, 1], d[:, 2]])
+    p = params
+    u1, u2 = phase_inputs(phase, Y, p)
+    out["psi"], out["dpsi"] = psi, dpsi
+    out["ddpsi"] = -p.m / p.I_b * u2
+    if "dddpsi" in names:
+        out["dddpsi"] = -p.m / p.I_b * phase_input_rate(phase, Y, d[:, 3], p)
+    out["u1"], out["u2"] = u1, u2
+    out["F"], out["tau"] = p.m * u1, p.m * u2
+    if phase == "stance":
+        out["F_act"] = actuator_force(Y, p, u1)
+        if "grf_n" in names or "grf_t" in names:
+            out["grf_n"], out["grf_t"] = ground_reaction(Y, p)
+    else:
+        zero = np.zeros_like(u1)
+        out["F_act"], out["grf_n"], out["grf_t"] = zero, zero, zero
+    return {c: out[c] for c in names}
+
+
 class Trajectory:
     """A planned stance or flight phase, evaluable at any time in [0, T].
 
@@ -296,26 +342,11 @@ class Trajectory:
         if unknown:
             raise ParameterError("channels", unknown, f"must be among {CHANNELS}")
         s = self._s(t, extrapolate)
-        flat_s = self.backend.flat(s)
-        d = flat_s / self.duration ** np.arange(4)[None, :, None]
-        out = dict(zip(_FLAT_NAMES, np.concatenate([d[0], d[1]]), strict=True))
-        Y = np.concatenate([d[:, 0], d[:, 1], d[:, 2]])
-        p = self.params
-        u1, u2 = phase_inputs(self.phase, Y, p)
+        d = self.backend.flat(s) / self.duration ** np.arange(4)[None, :, None]
         att = self.backend.attitude(s)
-        out["psi"] = self.psi0 + att[0]
-        out["dpsi"] = att[1] / self.duration
-        out["ddpsi"] = -p.m / p.I_b * u2
-        out["dddpsi"] = -p.m / p.I_b * phase_input_rate(self.phase, Y, d[:, 3], p)
-        out["u1"], out["u2"] = u1, u2
-        out["F"], out["tau"] = p.m * u1, p.m * u2
-        if self.phase == "stance":
-            out["F_act"] = actuator_force(Y, p, u1)
-            out["grf_n"], out["grf_t"] = ground_reaction(Y, p)
-        else:
-            zero = np.zeros_like(u1)
-            out["F_act"], out["grf_n"], out["grf_t"] = zero, zero, zero
-        return {c: out[c] for c in names}
+        return derived_channels(
+            self.phase, d, self.psi0 + att[0], att[1] / self.duration, self.params, names
+        )
 
     def __call__(self, channel: str, t, extrapolate: bool = False) -> np.ndarray:
         """One channel at times ``t``; a scalar time gives a shape-(1,) array."""
