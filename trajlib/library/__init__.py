@@ -4,6 +4,11 @@ Imports only :mod:`trajlib.planning` and :mod:`trajlib.model`. :mod:`.schema` ow
 format; the other modules each play one role on it.
 """
 
+from .answer import (
+    MAX_SAMPLES,
+    MIN_SAMPLES,
+    StanceAnswer,
+)
 from .container import (
     Axis,
     HeldOut,
@@ -15,12 +20,19 @@ from .container import (
 from .digest import (
     data_digests,
 )
+from .inputs import (
+    STANCE_INPUTS,
+    InputSpec,
+    boundary_arrays_from_inputs,
+    problem_from_inputs,
+)
 from .lookup import (
     GRID_EDGE_TOLERANCE,
     InfeasibleCellError,
     InterpolatedSamples,
     LookupFailed,
     LookupResult,
+    OnlineSolveError,
     OutsideGridError,
     StanceLookup,
     UnconvergedCellError,
@@ -126,4 +138,12 @@ __all__ = [
     "LookupResult",
     "StanceLookup",
     "GRID_EDGE_TOLERANCE",
+    "StanceAnswer",
+    "MAX_SAMPLES",
+    "MIN_SAMPLES",
+    "InputSpec",
+    "STANCE_INPUTS",
+    "problem_from_inputs",
+    "boundary_arrays_from_inputs",
+    "OnlineSolveError",
 ]

@@ -31,6 +31,7 @@ Exceptions::
     └── LookupFailed (ValueError)
         ├── OutsideGridError       a query point lies outside the grid's box
         ├── UnconvergedCellError   the cell holding the point has a failed corner
+        ├── OnlineSolveError       :meth:`StanceLookup.solve` did not converge
         └── InfeasibleCellError    (``require_feasible``) the cell has an infeasible
                                    corner, or the served samples miss a margin
 """
@@ -38,24 +39,24 @@ Exceptions::
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..model.errors import ParameterError, TrajlibError
-from ..planning.feasibility import MARGIN_CHANNELS, extremes, margins_from_extremes
+from ..model.params import StanceCost
+from ..planning.bvp import solve_stance
 from ..planning.trajectory import (
     CHANNEL_UNITS,
     CHANNELS,
-    SampledBackend,
     Trajectory,
     derived_channels,
 )
+from .answer import StanceAnswer, real, real_array, sample_times, serve_nodes
 from .container import StanceLibrary
-from .inputs import boundary_arrays_from_inputs
-from .sampling import correction_basis, hermite_sample, integrate_attitude_nodes
+from .inputs import boundary_arrays_from_inputs, problem_from_inputs, solver_options
+from .sampling import correction_basis
 from .schema import ERROR_CHANNELS, MARGIN_NAMES
 
 __all__ = [
@@ -63,20 +64,16 @@ __all__ = [
     "OutsideGridError",
     "UnconvergedCellError",
     "InfeasibleCellError",
+    "OnlineSolveError",
     "InterpolatedSamples",
     "LookupResult",
     "StanceAnswer",
     "StanceLookup",
     "GRID_EDGE_TOLERANCE",
-    "MAX_SAMPLES",
-    "MIN_SAMPLES",
 ]
 
 GRID_EDGE_TOLERANCE = 1e-12  # relative slack on the grid box, for round-off at the edges
 NODE_SNAP = 1e-9  # fraction of a cell within which a point is taken to be on the node
-TIME_TOLERANCE = 1e-12  # relative slack on t ∈ [0, T] for explicit times
-MIN_SAMPLES = 2  # a sample count covers both ends
-MAX_SAMPLES = 10_001  # samples per point: caps the work and the answer's size
 _FLAT = 2 * 4  # [l, γ] × d^k/ds^k, k = 0..3
 
 
@@ -107,6 +104,21 @@ class UnconvergedCellError(LookupFailed):
     def __init__(self, message: str, cell: tuple[int, ...], index: int):
         super().__init__(message)
         self.cell, self.index = cell, index
+
+
+class OnlineSolveError(LookupFailed):
+    """An online solve (:meth:`StanceLookup.solve`) did not converge.
+
+    Attributes
+    ----------
+    status : SolveStatus
+    detail : str
+        The solver's message.
+    """
+
+    def __init__(self, message: str, status, detail: str):
+        super().__init__(message)
+        self.status, self.detail = status, detail
 
 
 class InfeasibleCellError(LookupFailed):
@@ -140,64 +152,6 @@ class InterpolatedSamples:
 
 
 @dataclass(frozen=True)
-class StanceAnswer:
-    """Boundary-exact answers at m points, as arrays.
-
-    Attributes
-    ----------
-    duration : ndarray, shape (m,)
-        Stance time T, s.
-    t : ndarray, shape (m, n)
-        Sample times from touchdown, s.
-    channels : dict of str to ndarray, shape (m, n)
-        The channels asked for (units in :data:`trajlib.CHANNEL_UNITS`).
-    cell : ndarray, shape (m, d), int
-        Lower-corner index of each point's cell.
-    feasible : ndarray, shape (m,), bool
-        Every corner of the cell is feasible and the served samples meet every margin.
-    margins : dict of str to ndarray, shape (m,)
-        Margins of the served samples (interior samples; NaN where there are none).
-    cell_margins : dict of str to ndarray, shape (m,)
-        The smallest margin over the cell's corners.
-    error : ndarray, shape (m, len(ERROR_CHANNELS))
-        The library's held-out error estimate of the cell; NaN where it has none.
-    s_nodes : ndarray, shape (N,)
-        The library's normalised-time nodes.
-    flat_nodes : ndarray, shape (m, 2, 4, N)
-        Corrected d^k/ds^k of [l, γ] at the nodes.
-    psi_nodes : ndarray, shape (m, 3, N)
-        ψ − ψ0, dψ/ds, d²ψ/ds² at the nodes (rad).
-    psi0 : ndarray, shape (m,)
-        Body angle at touchdown, rad.
-    """
-
-    duration: np.ndarray
-    t: np.ndarray
-    channels: dict[str, np.ndarray]
-    cell: np.ndarray
-    feasible: np.ndarray
-    margins: dict[str, np.ndarray]
-    cell_margins: dict[str, np.ndarray]
-    error: np.ndarray
-    s_nodes: np.ndarray
-    flat_nodes: np.ndarray
-    psi_nodes: np.ndarray
-    psi0: np.ndarray
-
-    def trajectory(self, i: int, params) -> Trajectory:
-        """Point ``i``'s answer as a :class:`~trajlib.Trajectory` (quintic Hermite on the nodes)."""
-        backend = SampledBackend(self.s_nodes, self.flat_nodes[i, :, :3], self.psi_nodes[i])
-        return Trajectory(backend, float(self.duration[i]), params, "stance", float(self.psi0[i]))
-
-    def error_estimate(self, i: int) -> dict[str, float | None]:
-        """Point ``i``'s error estimate per channel of ERROR_CHANNELS (None: no estimate)."""
-        return {
-            ch: (float(v) if np.isfinite(v) else None)
-            for ch, v in zip(ERROR_CHANNELS, self.error[i], strict=True)
-        }
-
-
-@dataclass(frozen=True)
 class LookupResult:
     """One answered query.
 
@@ -227,50 +181,6 @@ class LookupResult:
     feasible: bool = True
     margins: dict[str, float] = field(default_factory=dict)
     sample_margins: dict[str, float] = field(default_factory=dict)
-
-
-def _real(name: str, value) -> float:
-    """A finite real number (not a bool), or ParameterError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ParameterError(name, value, "must be a finite real number")
-    try:
-        x = float(value)
-    except (OverflowError, ValueError):
-        raise ParameterError(name, value, "must be a finite real number") from None
-    if not math.isfinite(x):
-        raise ParameterError(name, value, "must be a finite real number")
-    return x
-
-
-def _real_array(name: str, value) -> np.ndarray:
-    """A float array of finite values, or ParameterError naming ``name``."""
-    if isinstance(value, np.ndarray) and value.dtype == np.float64:
-        if not np.isfinite(value).all():
-            raise ParameterError(name, value, "must be finite real numbers")
-        return value
-    if type(value) is float:
-        if not math.isfinite(value):
-            raise ParameterError(name, value, "must be a finite real number")
-        return np.asarray(value)
-    if isinstance(value, numbers.Real | bool) or value is None:
-        return np.asarray(_real(name, value))
-    try:
-        arr = np.asarray(value)
-    except (OverflowError, ValueError, TypeError):
-        raise ParameterError(name, value, "must be finite real numbers") from None
-    if arr.dtype.kind not in "iuf" or arr.dtype.kind == "b":
-        if arr.dtype == object:
-            flat = [_real(name, v) for v in arr.ravel()]
-            arr = np.asarray(flat, dtype=float).reshape(arr.shape)
-        else:
-            raise ParameterError(name, value, "must be finite real numbers")
-    try:
-        arr = arr.astype(float)
-    except OverflowError:
-        raise ParameterError(name, value, "must be finite real numbers") from None
-    if not np.all(np.isfinite(arr)):
-        raise ParameterError(name, value, "must be finite real numbers")
-    return arr
 
 
 class StanceLookup:
@@ -396,12 +306,12 @@ class StanceLookup:
                 raise ParameterError(
                     "point", dict(points), f"must name exactly the axes {self.names}"
                 )
-            cols = np.broadcast_arrays(*(_real_array(n, points[n]) for n in self.names))
+            cols = np.broadcast_arrays(*(real_array(n, points[n]) for n in self.names))
             arr = np.stack([c.ravel() for c in cols], axis=-1)
         elif isinstance(points, Sequence) and points and isinstance(points[0], Mapping):
             arr = np.concatenate([self.as_points(p) for p in points])
         else:
-            arr = np.atleast_2d(_real_array("points", points))
+            arr = np.atleast_2d(real_array("points", points))
         if arr.ndim != 2 or arr.shape[1] != len(self.names) or arr.shape[0] == 0:
             raise ParameterError(
                 "points", arr.shape, f"is expected to have shape (m, {len(self.names)}), m >= 1"
@@ -519,7 +429,7 @@ class StanceLookup:
         m = x.shape[0]
         if "dpsi0" in self.names:
             value = x[:, self.names.index("dpsi0")]
-            if dpsi0 is not None and np.any(_real_array("dpsi0", dpsi0) != value):
+            if dpsi0 is not None and np.any(real_array("dpsi0", dpsi0) != value):
                 raise ParameterError(
                     "dpsi0", dpsi0, "is an axis of this library; give it in the point"
                 )
@@ -527,50 +437,20 @@ class StanceLookup:
         stored = self._constants.get("dpsi0", 0.0)
         if dpsi0 is None:
             return np.full(m, stored)
-        value = np.broadcast_to(_real_array("dpsi0", dpsi0), (m,)).astype(float)
+        value = np.broadcast_to(real_array("dpsi0", dpsi0), (m,)).astype(float)
         if self._attitude and np.any(value != stored):
             # With attitude targets the solution depends on ψ̇0; only the stored one is valid.
             raise ParameterError("dpsi0", dpsi0, f"must equal the library's constant {stored}")
         return value
 
     def _per_point(self, name: str, value, m: int) -> np.ndarray:
-        arr = _real_array(name, value)
+        arr = real_array(name, value)
         try:
             return np.broadcast_to(arr, (m,)).astype(float)
         except ValueError:
             raise ParameterError(
                 name, arr.shape, f"must be a scalar or have shape ({m},)"
             ) from None
-
-    def _sample_s(self, T: np.ndarray, samples, times) -> np.ndarray | None:
-        """Normalised sample times (m, n); None for the library's own nodes."""
-        if times is not None:
-            if samples is not None:
-                raise ParameterError("times", times, "cannot be given together with `samples`")
-            t = _real_array("times", times)
-            if t.ndim != 1 or not MIN_SAMPLES - 1 <= t.size <= MAX_SAMPLES:
-                raise ParameterError(
-                    "times", t.shape, f"must be a list of 1 to {MAX_SAMPLES} times, s"
-                )
-            s = t[None, :] / T[:, None]
-            bad = (s < -TIME_TOLERANCE) | (s > 1 + TIME_TOLERANCE)
-            if np.any(bad):
-                i, j = np.argwhere(bad)[0]
-                raise ParameterError(
-                    "times", float(t[j]), f"must lie in [0, T = {T[i]!r}] s (point {int(i)})"
-                )
-            return np.clip(s, 0.0, 1.0)
-        if samples is None:
-            return None
-        if isinstance(samples, bool) or not isinstance(samples, numbers.Integral):
-            raise ParameterError("samples", samples, "must be an integer")
-        if not MIN_SAMPLES <= int(samples) <= MAX_SAMPLES:
-            raise ParameterError("samples", samples, f"must lie in [{MIN_SAMPLES}, {MAX_SAMPLES}]")
-        if int(samples) == self.s.size and np.array_equal(
-            self.s, np.linspace(0.0, 1.0, self.s.size)
-        ):
-            return None
-        return np.broadcast_to(np.linspace(0.0, 1.0, int(samples)), (T.size, int(samples)))
 
     def answer(
         self,
@@ -608,10 +488,7 @@ class StanceLookup:
         InfeasibleCellError
             With ``require_feasible=True``.
         """
-        names = CHANNELS if channels is None else tuple(channels)
-        unknown = [c for c in names if c not in CHANNEL_UNITS]
-        if unknown or not names:
-            raise ParameterError("channels", list(names), f"must be among {CHANNELS}")
+        names = self._channel_names(channels)
         x = self.as_points(points)
         m = x.shape[0]
         psi0 = self._per_point("psi0", psi0, m)
@@ -634,68 +511,132 @@ class StanceLookup:
         mismatch = self._targets(x, T, shift) - corners  # (m, end, order, output)
         E = np.moveaxis(mismatch, 3, 1).reshape(m, 2, 6)  # [e0 (3), e1 (3)] per output
         flat = flat + (E @ self._basis).reshape(m, 2, 4, N)
-        # Step 4: channels from the corrected flat outputs. The double integral of ψ'' is
-        # linear in ψ'': the interpolated stored ψ integrates the corners' mean ψ''
-        # exactly, so the quadrature only integrates what the correction and the
-        # nonlinearity add to it (zero at a node).
-        p = self.params
-        wanted = tuple(dict.fromkeys(names + MARGIN_CHANNELS + ("ddpsi", "dddpsi")))
-        powers = T[:, None] ** np.arange(4)[None, :]  # (m, 4)
-        Yn = np.moveaxis(flat / powers[:, None, :, None], 0, 2)  # (2, 4, m, N)
-        ch = derived_channels("stance", Yn, 0.0, 0.0, p, wanted)
-        f = ch["ddpsi"] * (T**2)[:, None]
-        extra_pos, extra_rate = integrate_attitude_nodes(
-            f - psi_lin[:, 2], ch["dddpsi"] * (T**3)[:, None] - dddpsi_lin, self._h, 0.0 * T
-        )
-        drift = (dpsi0 * T)[:, None]
-        pos = psi_lin[:, 0] + extra_pos + drift * self.s
-        rate = psi_lin[:, 1] + extra_rate + drift
-        psi_nodes = np.stack([pos, rate, f], axis=1)  # (m, 3, N)
-        s = self._sample_s(T, samples, times)
-        if s is None:
-            s = np.broadcast_to(self.s, (m, N))
-            ch["psi"], ch["dpsi"] = psi0[:, None] + pos, rate / T[:, None]
-        else:
-            values = np.concatenate([flat[:, :, :3], psi_nodes[:, None]], axis=1)  # (m, 3, 3, N)
-            v = hermite_sample(self.s, values, s, 3)  # (m, 3, 4, n)
-            d = np.moveaxis(v[:, :2] / powers[:, None, :, None], 0, 2)
-            psi, dpsi = psi0[:, None] + v[:, 2, 0], v[:, 2, 1] / T[:, None]
-            ch = derived_channels("stance", d, psi, dpsi, p, wanted)
-        # Feasibility of what is served, on the interior samples.
-        interior = (s > TIME_TOLERANCE) & (s < 1 - TIME_TOLERANCE)
-        margins = margins_from_extremes(extremes("stance", ch, p, interior), p)
         idx = tuple(cell.T)
-        cell_margins = {k: self.cell_margins[k][idx] for k in MARGIN_NAMES}
-        passed = np.all([~(v < 0) for v in margins.values()], axis=0)  # NaN: unchecked
-        feasible = self.cell_feasible[idx] & passed
-        if self.require_feasible and not np.all(passed):
-            i = int(np.flatnonzero(~passed)[0])
-            c = tuple(int(k) for k in cell[i])
-            failing = {k: float(v[i]) for k, v in margins.items() if v[i] < 0}
-            raise InfeasibleCellError(
-                f"the answer at the point {dict(zip(self.names, x[i].tolist(), strict=True))} "
-                f"misses a margin on its samples ({failing}); require_feasible is set.",
-                c,
-                i,
-                failing,
-            )
         error = (
             np.full((m, len(ERROR_CHANNELS)), np.nan) if self._error is None else self._error[idx]
         )
-        return StanceAnswer(
-            duration=T,
-            t=s * T[:, None],
-            channels={c: ch[c] for c in names},
-            cell=cell,
-            feasible=feasible,
-            margins=margins,
-            cell_margins=cell_margins,
-            error=error,
-            s_nodes=self.s,
-            flat_nodes=flat,
-            psi_nodes=psi_nodes,
+        out = serve_nodes(
+            self.s,
+            T,
+            flat,
+            psi_lin,
+            dddpsi_lin,
+            self.params,
+            names,
             psi0=psi0,
+            dpsi0=dpsi0,
+            s=sample_times(self.s, T, samples, times),
+            cell=cell,
+            cell_feasible=self.cell_feasible[idx],
+            cell_margins={k: self.cell_margins[k][idx] for k in MARGIN_NAMES},
+            error=error,
         )
+        if self.require_feasible and not np.all(out.passed):
+            i = int(np.flatnonzero(~out.passed)[0])
+            failing = {k: float(v[i]) for k, v in out.margins.items() if v[i] < 0}
+            raise InfeasibleCellError(
+                f"the answer at the point {dict(zip(self.names, x[i].tolist(), strict=True))} "
+                f"misses a margin on its samples ({failing}); require_feasible is set.",
+                tuple(int(k) for k in cell[i]),
+                i,
+                failing,
+            )
+        return out
+
+    def solve(
+        self,
+        point,
+        *,
+        time_limit: float | None = None,
+        samples: int | None = None,
+        times=None,
+        channels=None,
+        psi0=0.0,
+        dpsi0=None,
+        liftoff_shift=0.0,
+    ) -> StanceAnswer:
+        """Solve the library's problem at one point online, answered like :meth:`answer`.
+
+        For points the library cannot answer (outside the grid, a failed cell). The point
+        need not lie in the grid, but it must be a valid problem. The answer has
+        ``source="solver"``, no cell and no error estimate (the solver's own tolerance
+        holds).
+
+        Parameters
+        ----------
+        point : mapping or array_like, shape (d,)
+        time_limit : float, optional
+            Wall-clock cap on the solve, s; default the library's solver setting.
+        samples, times, channels, psi0, dpsi0, liftoff_shift : see :meth:`answer`
+
+        Raises
+        ------
+        ParameterError
+            Invalid inputs (the message names the field).
+        OnlineSolveError
+            The solve did not converge (including running out of time).
+        """
+        names = self._channel_names(channels)
+        x = self.as_points(point)
+        if x.shape[0] != 1:
+            raise ParameterError("point", x.shape, "is expected to be one point")
+        psi0 = self._per_point("psi0", psi0, 1)
+        shift = float(self._per_point("liftoff_shift", liftoff_shift, 1)[0])
+        rate0 = self._dpsi0(x, dpsi0)
+        if time_limit is not None:
+            time_limit = real("time_limit", time_limit)
+        inputs = {**self._inputs(x), "dpsi0": rate0}
+        spec = self.library.grid_spec
+        problem = problem_from_inputs(
+            {k: float(np.asarray(v).ravel()[0]) for k, v in inputs.items()},
+            self.params,
+            StanceCost(**spec["cost"]),
+            self._convention,
+            self._attitude,
+            shift,
+        )
+        sol = solve_stance(problem, solver_options(spec["solver"], time_limit))
+        if not sol.success:
+            raise OnlineSolveError(
+                f"the online solve at {dict(zip(self.names, x[0].tolist(), strict=True))} "
+                f"did not converge ({sol.status.name}: {sol.message}).",
+                sol.status,
+                sol.message,
+            )
+        T = np.array([sol.duration])
+        backend = sol.trajectory.backend
+        flat = backend.flat(self.s)[None]  # (1, 2, 4, N)
+        att = backend.attitude(self.s)
+        d_t = np.moveaxis(flat / T[:, None, None, None] ** np.arange(4)[:, None], 0, 2)
+        acc = derived_channels("stance", d_t, 0.0, 0.0, self.params, ("ddpsi", "dddpsi"))
+        drift = rate0[0] * T[0]
+        psi_own = np.stack([att[0] - drift * self.s, att[1] - drift, acc["ddpsi"][0] * T[0] ** 2])[
+            None
+        ]
+        return serve_nodes(
+            self.s,
+            T,
+            flat,
+            psi_own,
+            acc["dddpsi"] * T[0] ** 3,
+            self.params,
+            names,
+            psi0=psi0,
+            dpsi0=rate0,
+            s=sample_times(self.s, T, samples, times),
+            cell=None,
+            cell_feasible=np.ones(1, dtype=bool),
+            cell_margins={k: np.full(1, np.nan) for k in MARGIN_NAMES},
+            error=np.full((1, len(ERROR_CHANNELS)), np.nan),
+            source="solver",
+        )
+
+    def _channel_names(self, channels) -> tuple[str, ...]:
+        names = CHANNELS if channels is None else tuple(channels)
+        unknown = [c for c in names if not isinstance(c, str) or c not in CHANNEL_UNITS]
+        if unknown or not names:
+            raise ParameterError("channels", list(names), f"must be among {CHANNELS}")
+        return tuple(dict.fromkeys(names))
 
     def trajectories(
         self, points, *, dpsi0: float | None = None, psi0: float = 0.0, liftoff_shift=0.0
@@ -766,7 +707,7 @@ class StanceLookup:
         if x.shape[0] != 1:
             raise ParameterError("point", x.shape, "is expected to be one point")
         for name, value in (("psi0", psi0), ("liftoff_shift", liftoff_shift)):
-            _real(name, value)
+            real(name, value)
         a = self.answer(x, channels=("l",), psi0=psi0, dpsi0=dpsi0, liftoff_shift=liftoff_shift)
         return LookupResult(
             a.trajectory(0, self.params),

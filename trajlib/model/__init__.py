@@ -11,6 +11,7 @@ from .boundary import (
     flat_state_at_contact,
     nominal_touchdown,
     stance_boundary,
+    stance_boundary_arrays,
 )
 from .coords import (
     cartesian_to_polar,
@@ -43,6 +44,7 @@ from .flatness import (
     u2_hessian,
 )
 from .params import (
+    PARAM_UNITS,
     GaitTarget,
     HopperParams,
     StanceCost,
@@ -60,6 +62,7 @@ from .placement import (
 )
 
 __all__ = [
+    "PARAM_UNITS",
     "TrajlibError",
     "ParameterError",
     "ConventionError",
@@ -100,4 +103,5 @@ __all__ = [
     "MAX_PLACEMENT_FRACTION",
     "flight_time",
     "apex_vertical_speed",
+    "stance_boundary_arrays",
 ]

@@ -12,7 +12,14 @@ from dataclasses import dataclass, fields
 
 from .errors import ParameterError
 
-__all__ = ["HopperParams", "StanceCost", "GaitTarget", "check_finite", "check_positive"]
+__all__ = [
+    "PARAM_UNITS",
+    "HopperParams",
+    "StanceCost",
+    "GaitTarget",
+    "check_finite",
+    "check_positive",
+]
 
 
 def check_finite(name: str, value: float) -> float:
@@ -32,6 +39,21 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False) -> floa
     if v < 0 or (v == 0 and not allow_zero):
         raise ParameterError(name, value, "must be >= 0" if allow_zero else "must be > 0")
     return v
+
+
+PARAM_UNITS = {
+    "m": "kg",
+    "k": "N/m",
+    "c": "N*s/m",
+    "l0": "m",
+    "l_min": "m",
+    "I_b": "kg*m^2",
+    "J_leg": "kg*m^2",
+    "g": "m/s^2",
+    "mu": "1",
+    "F_max": "N",
+    "tau_max": "N*m",
+}  # unit of each HopperParams field, for file headers and the service's metadata
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,12 @@ from .collocation import (
 from .feasibility import (
     FEASIBILITY_SAMPLES,
     FRICTION_DEADBAND,
+    MARGIN_CHANNELS,
     NORMAL_FORCE_EPS,
     FeasibilityReport,
+    extremes,
     feasibility,
+    margins_from_extremes,
 )
 from .flight import (
     FlightPlan,
@@ -65,6 +68,7 @@ from .trajectory import (
     SplineBackend,
     Trajectory,
     TrajectoryBackend,
+    derived_channels,
     integrate_attitude,
 )
 
@@ -115,4 +119,8 @@ __all__ = [
     "FEASIBILITY_SAMPLES",
     "NORMAL_FORCE_EPS",
     "FRICTION_DEADBAND",
+    "derived_channels",
+    "MARGIN_CHANNELS",
+    "extremes",
+    "margins_from_extremes",
 ]
