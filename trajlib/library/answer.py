@@ -3,19 +3,18 @@
 :func:`serve_nodes` turns node data of m stance plans (the corrected interpolation of a
 library, or a fresh solve) into the channels served at the requested times, with the
 feasibility of those samples; :func:`sample_times` checks and normalises the requested
-times; :func:`real_array` is the strict number check every public entry point applies
-(finite reals only: no bools, strings, complex numbers, None or overflowing integers).
+times; :func:`trajlib.model.params.real_array` is the strict number check applied throughout.
 """
 
 from __future__ import annotations
 
-import math
 import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..model.errors import ParameterError
+from ..model.params import real_array
 from ..planning.feasibility import MARGIN_CHANNELS, extremes, margins_from_extremes
 from ..planning.trajectory import SampledBackend, Trajectory, derived_channels
 from .sampling import hermite_sample, integrate_attitude_nodes
@@ -25,8 +24,6 @@ __all__ = [
     "StanceAnswer",
     "serve_nodes",
     "sample_times",
-    "real",
-    "real_array",
     "MIN_SAMPLES",
     "MAX_SAMPLES",
     "TIME_TOLERANCE",
@@ -101,50 +98,6 @@ class StanceAnswer:
         }
 
 
-def real(name: str, value) -> float:
-    """A finite real number (not a bool), or ParameterError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ParameterError(name, value, "must be a finite real number")
-    try:
-        x = float(value)
-    except (OverflowError, ValueError):
-        raise ParameterError(name, value, "must be a finite real number") from None
-    if not math.isfinite(x):
-        raise ParameterError(name, value, "must be a finite real number")
-    return x
-
-
-def real_array(name: str, value) -> np.ndarray:
-    """A float array of finite values, or ParameterError naming ``name``."""
-    if isinstance(value, np.ndarray) and value.dtype == np.float64:
-        if not np.isfinite(value).all():
-            raise ParameterError(name, value, "must be finite real numbers")
-        return value
-    if type(value) is float:
-        if not math.isfinite(value):
-            raise ParameterError(name, value, "must be a finite real number")
-        return np.asarray(value)
-    if isinstance(value, numbers.Real | bool) or value is None:
-        return np.asarray(real(name, value))
-    try:
-        arr = np.asarray(value)
-    except (OverflowError, ValueError, TypeError):
-        raise ParameterError(name, value, "must be finite real numbers") from None
-    if arr.dtype.kind not in "iuf" or arr.dtype.kind == "b":
-        if arr.dtype == object:
-            flat = [real(name, v) for v in arr.ravel()]
-            arr = np.asarray(flat, dtype=float).reshape(arr.shape)
-        else:
-            raise ParameterError(name, value, "must be finite real numbers")
-    try:
-        arr = arr.astype(float)
-    except OverflowError:
-        raise ParameterError(name, value, "must be finite real numbers") from None
-    if not np.all(np.isfinite(arr)):
-        raise ParameterError(name, value, "must be finite real numbers")
-    return arr
-
-
 def sample_times(nodes: np.ndarray, T: np.ndarray, samples, times) -> np.ndarray | None:
     """Normalised sample times, shape (m, n); None for the nodes themselves.
 
@@ -175,7 +128,7 @@ def sample_times(nodes: np.ndarray, T: np.ndarray, samples, times) -> np.ndarray
         if np.any(bad):
             i, j = np.argwhere(bad)[0]
             raise ParameterError(
-                "times", float(t[j]), f"must lie in [0, T = {T[i]!r}] s (point {int(i)})"
+                "times", float(t[j]), f"must lie in [0, T = {float(T[i])!r}] s (point {int(i)})"
             )
         return np.minimum(np.maximum(s, 0.0), 1.0)
     if samples is None:

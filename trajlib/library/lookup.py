@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..model.errors import ParameterError, TrajlibError
-from ..model.params import StanceCost
+from ..model.params import StanceCost, real, real_array
 from ..planning.bvp import solve_stance
 from ..planning.trajectory import (
     CHANNEL_UNITS,
@@ -53,7 +53,7 @@ from ..planning.trajectory import (
     Trajectory,
     derived_channels,
 )
-from .answer import StanceAnswer, real, real_array, sample_times, serve_nodes
+from .answer import StanceAnswer, sample_times, serve_nodes
 from .container import StanceLibrary
 from .inputs import boundary_arrays_from_inputs, problem_from_inputs, solver_options
 from .sampling import correction_basis
@@ -331,7 +331,7 @@ class StanceLookup:
             i, j = np.argwhere(out)[0]
             bounds = (float(self._lo[j]), float(self._hi[j]))
             raise OutsideGridError(
-                f"`{self.names[j]}` = {x[i, j]!r} lies outside the library's grid "
+                f"`{self.names[j]}` = {float(x[i, j])!r} lies outside the library's grid "
                 f"[{bounds[0]!r}, {bounds[1]!r}].",
                 self.names[j],
                 float(x[i, j]),
@@ -353,7 +353,7 @@ class StanceLookup:
             frac[:, j] = np.clip((x[:, j] - ax[c]) / (ax[c + 1] - ax[c]), 0.0, 1.0)
         return cell, frac
 
-    def _check_cells(self, x: np.ndarray, cell: np.ndarray) -> None:
+    def _check_cells(self, x: np.ndarray, cell: np.ndarray, require_feasible: bool) -> None:
         idx = tuple(cell.T)
         bad = ~self.cell_ok[idx]
         if np.any(bad):
@@ -366,7 +366,7 @@ class StanceLookup:
                 c,
                 i,
             )
-        if self.require_feasible:
+        if require_feasible:
             infeasible = ~self.cell_feasible[idx]
             if np.any(infeasible):
                 i = int(np.flatnonzero(infeasible)[0])
@@ -402,7 +402,7 @@ class StanceLookup:
         """
         x = self.as_points(points)
         cell, frac = self.locate(x)
-        self._check_cells(x, cell)
+        self._check_cells(x, cell, self.require_feasible)
         w, rows = self._weights(cell, frac)
         n = self._rows.shape[0]
         N = self.s.size
@@ -462,6 +462,7 @@ class StanceLookup:
         psi0=0.0,
         dpsi0=None,
         liftoff_shift=0.0,
+        require_feasible: bool | None = None,
     ) -> StanceAnswer:
         """Boundary-exact answers at m points, vectorised (steps 1–4 of the module docstring).
 
@@ -481,13 +482,16 @@ class StanceLookup:
             Body rate at touchdown, rad/s; default the library's (axis value or constant).
         liftoff_shift : float or array_like, shape (m,)
             δ in the liftoff angle γ_lo = −γ_td + δ, rad.
+        require_feasible : bool, optional
+            Override the lookup's setting for this call.
 
         Raises
         ------
         ParameterError, OutsideGridError, UnconvergedCellError
         InfeasibleCellError
-            With ``require_feasible=True``.
+            With ``require_feasible``.
         """
+        require = self.require_feasible if require_feasible is None else bool(require_feasible)
         names = self._channel_names(channels)
         x = self.as_points(points)
         m = x.shape[0]
@@ -495,7 +499,7 @@ class StanceLookup:
         shift = self._per_point("liftoff_shift", liftoff_shift, m)
         dpsi0 = self._dpsi0(x, dpsi0)
         cell, frac = self.locate(x)
-        self._check_cells(x, cell)
+        self._check_cells(x, cell, require)
         # Step 2: one gather and one product for T, the flat samples and the corners' own
         # boundary vectors.
         w, rows = self._weights(cell, frac)
@@ -531,7 +535,7 @@ class StanceLookup:
             cell_margins={k: self.cell_margins[k][idx] for k in MARGIN_NAMES},
             error=error,
         )
-        if self.require_feasible and not np.all(out.passed):
+        if require and not np.all(out.passed):
             i = int(np.flatnonzero(~out.passed)[0])
             failing = {k: float(v[i]) for k, v in out.margins.items() if v[i] < 0}
             raise InfeasibleCellError(

@@ -8,11 +8,16 @@ instead of silently becoming a default. Use :func:`dataclasses.replace` for swee
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, fields
+
+import numpy as np
 
 from .errors import ParameterError
 
 __all__ = [
+    "real",
+    "real_array",
     "PARAM_UNITS",
     "HopperParams",
     "StanceCost",
@@ -31,6 +36,61 @@ def check_finite(name: str, value: float) -> float:
     if not math.isfinite(v):
         raise ParameterError(name, value, "must be finite")
     return v
+
+
+def real(name: str, value) -> float:
+    """A finite real number (not a bool), or ParameterError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ParameterError(name, value, "must be a finite real number")
+    try:
+        x = float(value)
+    except (OverflowError, ValueError):
+        raise ParameterError(name, value, "must be a finite real number") from None
+    if not math.isfinite(x):
+        raise ParameterError(name, value, "must be a finite real number")
+    return x
+
+
+def real_array(name: str, value) -> np.ndarray:
+    """A float array of finite values, or ParameterError naming ``name``.
+
+    Finite reals only: bools, strings, complex numbers, None, objects and integers too
+    large for a float are refused, in sequences too.
+    """
+    if isinstance(value, np.ndarray) and value.dtype == np.float64:
+        if not np.isfinite(value).all():
+            raise ParameterError(name, value, "must be finite real numbers")
+        return value
+    if type(value) is float:
+        if not math.isfinite(value):
+            raise ParameterError(name, value, "must be a finite real number")
+        return np.asarray(value)
+    if isinstance(value, numbers.Real | bool) or value is None:
+        return np.asarray(real(name, value))
+    if isinstance(value, list | tuple):
+        try:
+            arr = np.asarray(value, dtype=object)
+        except ValueError:  # ragged
+            raise ParameterError(name, value, "must be finite real numbers") from None
+        flat = [real(name, v) for v in arr.ravel()]
+        return np.asarray(flat, dtype=float).reshape(arr.shape)
+    try:
+        arr = np.asarray(value)
+    except (OverflowError, ValueError, TypeError):
+        raise ParameterError(name, value, "must be finite real numbers") from None
+    if arr.dtype.kind not in "iuf" or arr.dtype.kind == "b":
+        if arr.dtype == object:
+            flat = [real(name, v) for v in arr.ravel()]
+            arr = np.asarray(flat, dtype=float).reshape(arr.shape)
+        else:
+            raise ParameterError(name, value, "must be finite real numbers")
+    try:
+        arr = arr.astype(float)
+    except OverflowError:
+        raise ParameterError(name, value, "must be finite real numbers") from None
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(name, value, "must be finite real numbers")
+    return arr
 
 
 def check_positive(name: str, value: float, *, allow_zero: bool = False) -> float:

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..model.errors import ExtrapolationError, ParameterError
 from ..model.flatness import actuator_force, ground_reaction, phase_input_rate, phase_inputs
-from ..model.params import HopperParams, check_positive
+from ..model.params import HopperParams, check_positive, real_array
 from .quintic import quintic_coefficients, quintic_eval
 
 __all__ = [
@@ -306,9 +306,10 @@ class Trajectory:
         self.psi0 = float(psi0)
 
     def _s(self, t, extrapolate: bool) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        if not np.all(np.isfinite(t)):
-            raise ExtrapolationError(f"`t` must be finite, but got {t!r}.")
+        try:
+            t = np.atleast_1d(real_array("t", t))
+        except ParameterError as exc:
+            raise ExtrapolationError(f"`t` must be finite real numbers, but got {t!r}.") from exc
         if not extrapolate:
             eps = 1e-12 * self.duration
             bad = (t < -eps) | (t > self.duration + eps)

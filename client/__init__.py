@@ -1,0 +1,1 @@
+"""The typed HTTP client of the trajectory service (needs only httpx and trajlib)."""

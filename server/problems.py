@@ -1,0 +1,160 @@
+"""Every error becomes one RFC 9457 problem document: the one mapping from errors to HTTP.
+
+Domain errors of trajlib map to problem types here (:data:`DOMAIN_PROBLEMS`), request
+validation errors are rewritten without ever echoing a non-finite or oversized value, and
+anything unexpected becomes a logged ``internal`` problem: never a bare 500, never a
+traceback in the body. The problem types are those of :mod:`client.protocol`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import orjson
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+import trajlib as tl
+from client.protocol import PROBLEM_JSON, PROBLEMS, problem_type
+
+__all__ = ["ProblemError", "problem_response", "install_handlers", "DOMAIN_PROBLEMS"]
+
+log = logging.getLogger("hopper.service")
+MAX_ECHO_CHARS = 80  # longest value repr echoed back in a problem
+MAX_ERRORS = 20  # schema violations listed per problem
+
+# Most specific first: the first match decides.
+DOMAIN_PROBLEMS: tuple[tuple[type[Exception], str], ...] = (
+    (tl.OutsideGridError, "outside-grid"),
+    (tl.UnconvergedCellError, "unconverged-cell"),
+    (tl.InfeasibleCellError, "infeasible"),
+    (tl.OnlineSolveError, "solve-failed"),
+    (tl.ParameterError, "invalid-parameter"),
+    (tl.ExtrapolationError, "invalid-parameter"),
+)
+_STATUS_SLUGS = {404: "not-found", 405: "method-not-allowed", 413: "body-too-large"}
+
+
+class ProblemError(Exception):
+    """Raised by the service layer to answer with a problem document."""
+
+    def __init__(self, slug: str, detail: str, **extra: Any):
+        super().__init__(detail)
+        self.slug, self.detail, self.extra = slug, detail, extra
+
+
+def safe_value(value: Any) -> Any:
+    """A JSON-safe echo of a value: finite numbers as they are, anything else as a short string."""
+    if isinstance(value, bool) or value is None:
+        return value
+    if isinstance(value, int) and abs(value) < 2**53:
+        return value
+    if isinstance(value, float) and math.isfinite(value):
+        return value
+    text = repr(value) if not isinstance(value, str) else value
+    return text if len(text) <= MAX_ECHO_CHARS else text[: MAX_ECHO_CHARS - 1] + "…"
+
+
+def problem_response(
+    slug: str, detail: str, instance: str | None = None, headers=None, **extra
+) -> Response:
+    """A problem+json response of type ``slug``."""
+    status, title = PROBLEMS[slug]
+    body = {"type": problem_type(slug), "title": title, "status": status, "detail": detail}
+    if instance is not None:
+        body["instance"] = instance
+    for k, v in extra.items():
+        if v is not None:
+            body[k] = safe_value(v) if k == "value" else v
+    return Response(
+        orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS),
+        status_code=status,
+        media_type=PROBLEM_JSON,
+        headers=headers,
+    )
+
+
+def _domain(exc: Exception) -> tuple[str, dict]:
+    slug = next((s for cls, s in DOMAIN_PROBLEMS if isinstance(exc, cls)), "internal")
+    if slug == "internal":
+        return slug, {}
+    extra: dict[str, Any] = {}
+    if isinstance(exc, tl.OutsideGridError):
+        extra = {
+            "field": f"point.{exc.axis}",
+            "value": exc.value,
+            "allowed": f"[{exc.bounds[0]!r}, {exc.bounds[1]!r}]",
+            "index": exc.index,
+        }
+    elif isinstance(exc, tl.UnconvergedCellError | tl.InfeasibleCellError):
+        extra = {"cell": list(exc.cell), "index": exc.index}
+    elif isinstance(exc, tl.ParameterError):
+        extra = {"field": exc.field, "value": exc.value, "allowed": exc.reason}
+    return slug, extra
+
+
+def _validation_problem(request: Request, exc: RequestValidationError) -> Response:
+    errors = []
+    for e in exc.errors()[:MAX_ERRORS]:
+        loc = [str(x) for x in e.get("loc", ()) if x != "body"]
+        if e.get("type") == "json_invalid":
+            loc = []
+        item = {"field": ".".join(loc) or "body", "message": e.get("msg", "")}
+        item["type"] = e.get("type")
+        if "input" in e and not isinstance(e["input"], dict | list):
+            item["value"] = safe_value(e["input"])
+        ctx = {k: v for k, v in (e.get("ctx") or {}).items() if k in ("ge", "gt", "le", "lt")}
+        if ctx:
+            item["allowed"] = ", ".join(f"{k} {safe_value(v)}" for k, v in ctx.items())
+        elif e.get("type") == "literal_error" and e.get("ctx"):
+            item["allowed"] = str(e["ctx"].get("expected", ""))[: MAX_ECHO_CHARS * 4]
+        errors.append(item)
+    first = errors[0] if errors else {"field": "body", "message": "invalid request"}
+    detail = f"`{first['field']}`: {first['message']}"
+    if "value" in first:
+        detail += f", but got {first['value']!r}"
+    if "allowed" in first:
+        detail += f" (allowed: {first['allowed']})"
+    return problem_response(
+        "invalid-request",
+        detail,
+        request.url.path,
+        field=first["field"],
+        value=first.get("value"),
+        allowed=first.get("allowed"),
+        errors=errors,
+    )
+
+
+def install_handlers(app: FastAPI) -> None:
+    """The one set of exception handlers of the app."""
+
+    @app.exception_handler(ProblemError)
+    async def _problem(request: Request, exc: ProblemError) -> Response:
+        return problem_response(exc.slug, exc.detail, request.url.path, **exc.extra)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> Response:
+        return _validation_problem(request, exc)
+
+    @app.exception_handler(tl.TrajlibError)
+    async def _trajlib(request: Request, exc: tl.TrajlibError) -> Response:
+        slug, extra = _domain(exc)
+        if slug == "internal":
+            log.exception("unmapped trajlib error on %s", request.url.path, exc_info=exc)
+            return problem_response("internal", "internal error; see the service log")
+        return problem_response(slug, str(exc), request.url.path, **extra)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        slug = _STATUS_SLUGS.get(exc.status_code, "internal")
+        return problem_response(slug, str(exc.detail), request.url.path, headers=exc.headers)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> Response:
+        log.exception("unexpected error on %s", request.url.path, exc_info=exc)
+        return problem_response("internal", "internal error; see the service log")

@@ -1,0 +1,1 @@
+"""One router per resource: health, library metadata, stance plans, flight plans, docs."""

@@ -1,0 +1,33 @@
+"""Liveness and readiness."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from starlette.responses import Response
+
+from ..deps import HolderDep
+from ..problems import problem_response
+from ..schemas import Health, Problem
+from ..service import encode
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/livez", response_model=Health, summary="The process is up")
+async def livez() -> Response:
+    return Response(encode({"status": "alive"}), media_type="application/json")
+
+
+@router.get(
+    "/readyz",
+    response_model=Health,
+    summary="A valid library is loaded",
+    responses={503: {"model": Problem, "description": "no valid library; `detail` says why"}},
+)
+async def readyz(holder: HolderDep) -> Response:
+    if holder.current is None:
+        return problem_response("not-ready", holder.reason, "/readyz")
+    return Response(
+        encode({"status": "ready", "checksum": holder.current.checksum}),
+        media_type="application/json",
+    )

@@ -1,0 +1,62 @@
+"""Stance plans: one point, or a batch answered in one vectorised lookup.
+
+(No ``from __future__ import annotations`` here: the request models are built per app,
+so FastAPI must see them as objects, not as names to resolve.)
+"""
+
+import anyio
+import anyio.to_thread
+from fastapi import APIRouter, Request
+from starlette.responses import Response
+
+import trajlib as tl
+
+from .. import service
+from ..deps import LibraryDep, SettingsDep
+from ..schemas import Problem, Schemas
+from .library import NOT_READY
+
+ERRORS = {
+    413: {"model": Problem, "description": "body-too-large"},
+    422: {
+        "model": Problem,
+        "description": "invalid-request, invalid-parameter, outside-grid, unconverged-cell, "
+        "infeasible or solve-failed (see `type`)",
+    },
+    **NOT_READY,
+}
+
+
+def stance_router(schemas: Schemas) -> APIRouter:
+    router = APIRouter(tags=["stance"])
+    StanceQuery, StanceBatchQuery = schemas.StanceQuery, schemas.StanceBatchQuery
+
+    @router.post(
+        "/stance",
+        response_model=schemas.StanceAnswer,
+        summary="The stance plan at one touchdown state",
+        responses=ERRORS,
+    )
+    async def stance(q: StanceQuery, lib: LibraryDep, settings: SettingsDep, request: Request):  # type: ignore[valid-type]
+        try:
+            a = service.stance(lib, q)
+        except tl.LookupFailed as exc:
+            if not (q.solve_online and service.online_fallback_allowed(exc, q.require_feasible)):
+                raise
+            limiter = request.app.state.online_limiter
+            a = await anyio.to_thread.run_sync(
+                service.stance_online, lib, q, settings.online_time_limit, limiter=limiter
+            )
+        body = service.stance_answer_body(lib, a, q.include_nodes)
+        return Response(service.encode(body), media_type="application/json")
+
+    @router.post(
+        "/stance/batch",
+        response_model=schemas.StanceBatchAnswer,
+        summary="Stance plans at many touchdown states, answered vectorised",
+        responses=ERRORS,
+    )
+    async def stance_batch(q: StanceBatchQuery, lib: LibraryDep):  # type: ignore[valid-type]
+        return Response(service.stance_batch(lib, q), media_type="application/json")
+
+    return router
