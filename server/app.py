@@ -13,9 +13,10 @@ import logging
 
 import anyio
 from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 
 import trajlib as tl
-from client.protocol import API_PREFIX
+from client.protocol import API_PREFIX, PROBLEM_JSON
 
 from .limits import BodySizeLimit
 from .problems import install_handlers
@@ -24,7 +25,7 @@ from .routes.flight import flight_router
 from .routes.health import router as health_router
 from .routes.library import library_router
 from .routes.stance import stance_router
-from .schemas import axis_bounds, build_schemas
+from .schemas import Problem, axis_bounds, build_schemas
 from .settings import ServiceSettings, get_settings
 from .state import LibraryHolder, load_library
 
@@ -43,6 +44,47 @@ def _holder(settings: ServiceSettings) -> LibraryHolder:
         holder.reason = f"{type(exc).__name__}: {exc}"
         log.error("not ready: %s", holder.reason)
     return holder
+
+
+# Error responses every operation may give, beyond those a route declares.
+_ALWAYS = {"500": "internal"}
+_V1 = {"503": "not-ready"}
+_WITH_BODY = {"413": "body-too-large", "422": "invalid-request (and the route's own types)"}
+
+
+def _problem_openapi(app: FastAPI) -> None:
+    """Declare every error response as problem+json (FastAPI's default 422 is plain JSON)."""
+
+    def openapi() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.pop("HTTPValidationError", None)
+        components.pop("ValidationError", None)
+        components["Problem"] = Problem.model_json_schema(
+            ref_template="#/components/schemas/{model}"
+        )
+        content = {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+        for path, operations in schema.get("paths", {}).items():
+            for method, op in operations.items():
+                responses = op.setdefault("responses", {})
+                extra = dict(_ALWAYS)
+                if path.startswith(API_PREFIX):
+                    extra |= _V1
+                if method in ("post", "put", "patch"):
+                    extra |= _WITH_BODY
+                for code, what in extra.items():
+                    responses.setdefault(code, {"description": f"problem+json: {what}"})
+                for code, response in responses.items():
+                    if code.isdigit() and int(code) >= 400:
+                        response["content"] = content
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi
 
 
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
@@ -77,6 +119,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     for router in (library_router(schemas), stance_router(schemas), flight_router(schemas)):
         app.include_router(router, prefix=API_PREFIX)
     install_docs(app)
+    _problem_openapi(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     return app
 

@@ -151,7 +151,8 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:
-        slug = _STATUS_SLUGS.get(exc.status_code, "internal")
+        fallback = "invalid-request" if 400 <= exc.status_code < 500 else "internal"
+        slug = _STATUS_SLUGS.get(exc.status_code, fallback)
         return problem_response(slug, str(exc.detail), request.url.path, headers=exc.headers)
 
     @app.exception_handler(Exception)

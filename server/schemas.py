@@ -135,12 +135,18 @@ INPUT_DOMAINS: dict[str, dict[str, float]] = {
 }
 
 
-def _axis_field(a: AxisBounds):
-    domain = INPUT_DOMAINS.get(a.name, {"ge": -1e6, "le": 1e6})
+def _axis_field(a: AxisBounds, *, grid: bool):
+    """The field of one axis: bounded by the grid, or (for online solves) by physics."""
+    if grid:
+        bounds = {"ge": a.low, "le": a.high}
+        where = "within the library's grid"
+    else:
+        bounds = INPUT_DOMAINS.get(a.name, {"ge": -1e6, "le": 1e6})
+        where = f"anywhere physical (the grid is [{a.low!r}, {a.high!r}])"
     return Field(
-        description=f"{a.description}, {a.units}; grid [{a.low!r}, {a.high!r}]",
-        json_schema_extra={"units": a.units, "x-grid-min": a.low, "x-grid-max": a.high},
-        **domain,
+        description=f"{a.description}, {a.units}; {where}",
+        json_schema_extra={"units": a.units},
+        **bounds,
     )
 
 
@@ -158,6 +164,7 @@ class Schemas:
 
     Point: type[BaseModel]
     StanceQuery: type[BaseModel]
+    StanceSolveQuery: type[BaseModel]
     StancePoint: type[BaseModel]
     StanceBatchQuery: type[BaseModel]
     StanceAnswer: type[BaseModel]
@@ -173,58 +180,67 @@ def build_schemas(axes: list[AxisBounds], *, max_batch: int, max_samples: int) -
         "Point",
         __config__=STRICT,
         __doc__=(
-            "A library point: its axes (the touchdown state and, where it is an axis, "
-            "the liftoff target). The schema bounds are the physical domain; the grid's "
-            "box is in `x-grid-min` / `x-grid-max`, and a point outside it is a 422 "
-            "outside-grid unless `solve_online` is set."
+            "A library point: its axes (the touchdown state and, where it is an axis, the "
+            "liftoff target), each within the grid. Outside it, use /v1/stance/solve."
         ),
-        **{a.name: (float, _axis_field(a)) for a in axes},
+        **{a.name: (float, _axis_field(a, grid=True)) for a in axes},
     )
-    point = {
-        "point": (Point, ...),
-        **_attitude_fields(),
-        "liftoff_shift": (
-            float,
-            Field(
-                0.0,
-                ge=-MAX_LIFTOFF_SHIFT,
-                le=MAX_LIFTOFF_SHIFT,
-                description="δ of the liftoff angle γ_lo = −γ_td + δ, rad",
+    AnyPoint = create_model(
+        "AnyPoint",
+        __config__=STRICT,
+        __doc__="A point of the library's problem anywhere in its physical domain.",
+        **{a.name: (float, _axis_field(a, grid=False)) for a in axes},
+    )
+
+    def point_fields(point_model) -> dict:
+        return {
+            "point": (point_model, ...),
+            **_attitude_fields(),
+            "liftoff_shift": (
+                float,
+                Field(
+                    0.0,
+                    ge=-MAX_LIFTOFF_SHIFT,
+                    le=MAX_LIFTOFF_SHIFT,
+                    description="δ of the liftoff angle γ_lo = −γ_td + δ, rad",
+                ),
             ),
-        ),
-    }
+        }
+
     common = {
         **_sampling_fields(max_samples),
         "require_feasible": (
             bool,
             Field(False, description="refuse (422 infeasible) instead of flagging"),
         ),
+        "include_nodes": (
+            bool,
+            Field(False, description="also return the node data a client rebuilds the plan from"),
+        ),
     }
-    StancePoint = create_model("StancePoint", __config__=STRICT, **point)
+    StancePoint = create_model("StancePoint", __config__=STRICT, **point_fields(Point))
     StanceQuery = create_model(
         "StanceQuery",
         __config__=STRICT,
-        **point,
+        **point_fields(Point),
         **common,
         solve_online=(
             bool,
             Field(
                 False,
                 description="solve online (under a time limit) where the library cannot "
-                "answer: outside the grid, a failed or (with require_feasible) infeasible cell",
+                "answer in its grid: a failed cell, or with require_feasible an infeasible one",
             ),
         ),
-        include_nodes=(
-            bool,
-            Field(False, description="also return the node data a client rebuilds the plan from"),
-        ),
+    )
+    StanceSolveQuery = create_model(
+        "StanceSolveQuery", __config__=STRICT, **point_fields(AnyPoint), **common
     )
     StanceBatchQuery = create_model(
         "StanceBatchQuery",
         __config__=STRICT,
         queries=(list[StancePoint], Field(min_length=1, max_length=max_batch)),
         **common,
-        include_nodes=(bool, Field(False, description="also return each plan's node data")),
     )
     margins = dict[str, float | None]
     answer_common = {
@@ -326,6 +342,7 @@ def build_schemas(axes: list[AxisBounds], *, max_batch: int, max_samples: int) -
     return Schemas(
         Point,
         StanceQuery,
+        StanceSolveQuery,
         StancePoint,
         StanceBatchQuery,
         StanceAnswer,

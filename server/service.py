@@ -40,7 +40,12 @@ def _units(names) -> dict[str, str]:
 
 
 def online_fallback_allowed(exc: Exception, require_feasible: bool) -> bool:
-    """Whether an online solve may stand in for a library answer that failed with ``exc``."""
+    """Whether an online solve may stand in for a library answer that failed with ``exc``.
+
+    A failed cell, or an infeasible one when only feasible answers are wanted. (Points
+    outside the grid do not reach the lookup: the schema bounds them; /v1/stance/solve
+    takes them.)
+    """
     if isinstance(exc, tl.OutsideGridError | tl.UnconvergedCellError):
         return True
     return require_feasible and isinstance(exc, tl.InfeasibleCellError)

@@ -30,6 +30,7 @@ ERRORS = {
 def stance_router(schemas: Schemas) -> APIRouter:
     router = APIRouter(tags=["stance"])
     StanceQuery, StanceBatchQuery = schemas.StanceQuery, schemas.StanceBatchQuery
+    StanceSolveQuery = schemas.StanceSolveQuery
 
     @router.post(
         "/stance",
@@ -47,6 +48,28 @@ def stance_router(schemas: Schemas) -> APIRouter:
             a = await anyio.to_thread.run_sync(
                 service.stance_online, lib, q, settings.online_time_limit, limiter=limiter
             )
+        body = service.stance_answer_body(lib, a, q.include_nodes)
+        return Response(service.encode(body), media_type="application/json")
+
+    @router.post(
+        "/stance/solve",
+        response_model=schemas.StanceAnswer,
+        summary="A stance plan solved online, anywhere in the physical domain",
+        description="Solves the library's problem at the point under the service's time "
+        "limit (`source: solver`), for points outside the grid. Slower than /v1/stance by "
+        "two orders of magnitude; the number of solves at once is bounded.",
+        responses=ERRORS,
+    )
+    async def stance_solve(
+        q: StanceSolveQuery, lib: LibraryDep, settings: SettingsDep, request: Request
+    ):  # type: ignore[valid-type]
+        a = await anyio.to_thread.run_sync(
+            service.stance_online,
+            lib,
+            q,
+            settings.online_time_limit,
+            limiter=request.app.state.online_limiter,
+        )
         body = service.stance_answer_body(lib, a, q.include_nodes)
         return Response(service.encode(body), media_type="application/json")
 
