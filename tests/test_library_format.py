@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY  # validate: fails; unreadable
+from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY  # validate: fails; damaged
 from trajlib.library import (
     ERROR_CHANNELS,
     MARGIN_NAMES,
@@ -232,7 +232,11 @@ def test_writer_refuses_data_at_failed_entries(lib, tmp_path):
 
 
 def _expect_rejected(path: Path, exc_type, match: str, code: int = EXIT_INVALID):
-    """read_library raises ``exc_type``; validate exits ``code`` and names the error."""
+    """read_library raises ``exc_type``; validate exits ``code`` and names the error.
+
+    A damaged file (any LibraryCorruptError) exits 4, like a missing one; a readable file
+    of another schema version, or an incomplete one, exits 1.
+    """
     with pytest.raises(exc_type, match=match):
         read_library(path)
     rep = validate_library(path)
@@ -264,7 +268,7 @@ def test_flipped_byte_in_data_is_rejected(tmp_path):
     raw = bytearray(path.read_bytes())
     raw[info.byte_offset + info.size // 2] ^= 0x01
     path.write_bytes(bytes(raw))
-    _expect_rejected(path, LibraryCorruptError, "entries/flat")
+    _expect_rejected(path, LibraryCorruptError, "entries/flat", EXIT_LIBRARY)
 
 
 def test_flipped_byte_in_metadata_is_rejected(tmp_path):
@@ -275,7 +279,7 @@ def test_flipped_byte_in_metadata_is_rejected(tmp_path):
     assert pos > 0
     raw[pos] ^= 0x20
     path.write_bytes(bytes(raw))
-    _expect_rejected(path, LibraryCorruptError, "damaged|readable")
+    _expect_rejected(path, LibraryCorruptError, "damaged|readable", EXIT_LIBRARY)
 
 
 @pytest.mark.parametrize(
@@ -304,7 +308,7 @@ def test_checksum_manifest_catches_rewritten_data(tmp_path):
     shutil.copy(COMMITTED, path)
     with h5py.File(path, "a") as f:
         f["entries/duration"][0, 0, 0] += 1e-9
-    _expect_rejected(path, LibraryCorruptError, "SHA-256 of `/entries/duration`")
+    _expect_rejected(path, LibraryCorruptError, "SHA-256 of `/entries/duration`", EXIT_LIBRARY)
 
 
 _SLOW_PUBLISHER = """

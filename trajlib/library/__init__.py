@@ -62,6 +62,7 @@ from .schema import (
     LibraryError,
     LibraryFormatError,
     LibraryUnreadableError,
+    LibraryWriteError,
     SchemaVersionError,
     check_schema,
 )
@@ -99,6 +100,7 @@ __all__ = [
     "LibraryUnreadableError",
     "SchemaVersionError",
     "IncompleteLibraryError",
+    "LibraryWriteError",
     "SUPPORTED_MAJOR",
     "MARGIN_UNITS",
     "check_schema",

@@ -21,6 +21,7 @@ from .schema import (
     LibraryError,
     LibraryFormatError,
     LibraryUnreadableError,
+    _one_line,
     check_schema,
 )
 
@@ -28,22 +29,49 @@ __all__ = [
     "read_library",
 ]
 
+# What h5py and NumPy raise on a damaged file. HDF5's own errors arrive as OSError,
+# RuntimeError ("Object visitation failed", "Can't synchronously determine if attribute
+# exists") or KeyError (a lookup through a damaged B-tree); damaged names and strings as
+# UnicodeError (a ValueError); damaged dataspaces and datatypes as ValueError, TypeError,
+# IndexError, OverflowError or MemoryError. Each becomes a LibraryCorruptError.
+_DAMAGE = (
+    OSError,
+    RuntimeError,
+    KeyError,
+    ValueError,
+    TypeError,
+    IndexError,
+    OverflowError,
+    MemoryError,
+)
 
-def _attr(f: h5py.File, name: str) -> Any:
-    if name not in f.attrs:
-        raise LibraryFormatError(f"root attribute `{name}` is missing.")
-    v = f.attrs[name]
+
+def _attr(f: h5py.File, name: str, *, required: bool = True) -> Any:
+    """A root attribute, str-decoded; ``None`` if absent and not ``required``."""
+    try:
+        present = name in f.attrs
+        v = f.attrs[name] if present else None
+    except _DAMAGE as exc:
+        raise LibraryCorruptError(
+            f"root attribute `{name}` cannot be read ({_one_line(exc)}); the file is damaged."
+        ) from exc
+    if not present:
+        if required:
+            raise LibraryFormatError(f"root attribute `{name}` is missing.")
+        return None
     return v.decode() if isinstance(v, bytes) else v
 
 
 def _read(f: h5py.File, name: str) -> np.ndarray:
-    if name not in f:
-        raise LibraryFormatError(f"dataset `/{name}` is missing.")
     try:
-        return f[name][()]
-    except OSError as exc:  # Fletcher32 or a damaged chunk index
-        err = LibraryCorruptError(f"dataset `/{name}` cannot be read ({exc}); the file is damaged.")
+        if name in f:
+            return f[name][()]
+    except _DAMAGE as exc:  # Fletcher32, a damaged chunk index or object header
+        err = LibraryCorruptError(
+            f"dataset `/{name}` cannot be read ({_one_line(exc)}); the file is damaged."
+        )
         raise err from exc
+    raise LibraryFormatError(f"dataset `/{name}` is missing.")
 
 
 def read_library(path: str | os.PathLike, *, verify: bool = True) -> StanceLibrary:
@@ -66,7 +94,8 @@ def read_library(path: str | os.PathLike, *, verify: bool = True) -> StanceLibra
     LibraryUnreadableError
         The file cannot be opened as HDF5 (not HDF5, truncated).
     LibraryCorruptError
-        Unreadable datasets, Fletcher32 or SHA-256 mismatch.
+        Damaged HDF5 metadata (object headers, B-trees, attribute storage) or data
+        (Fletcher32), or a SHA-256 mismatch: any error HDF5 raises while reading.
     SchemaVersionError
         Another schema, or an unsupported major version.
     IncompleteLibraryError
@@ -79,9 +108,10 @@ def read_library(path: str | os.PathLike, *, verify: bool = True) -> StanceLibra
         raise FileNotFoundError(f"no library at {str(path)!r}")
     try:
         f = h5py.File(path, "r")
-    except OSError as exc:
+    except _DAMAGE as exc:
         raise LibraryUnreadableError(
-            f"{str(path)!r} is not a readable HDF5 file ({exc}); it may be truncated or damaged."
+            f"{str(path)!r} is not a readable HDF5 file ({_one_line(exc)}); "
+            "it may be truncated or damaged."
         ) from exc
     try:
         with f:
@@ -89,15 +119,25 @@ def read_library(path: str | os.PathLike, *, verify: bool = True) -> StanceLibra
     except LibraryError as exc:
         exc.add_note(f"library file: {path}")
         raise
-    except (OSError, KeyError, ValueError, TypeError) as exc:
+    except _DAMAGE as exc:
         err = LibraryCorruptError(
-            f"{str(path)!r} cannot be read as a library ({type(exc).__name__}: {exc})."
+            f"{str(path)!r} cannot be read as a library ({_one_line(exc)}); the file is damaged."
         )
         raise err from exc
 
 
+def _checked_attrs_digest(f: h5py.File) -> str:
+    try:
+        return _attrs_digest(f)
+    except _DAMAGE as exc:  # visiting the objects reads every object header
+        raise LibraryCorruptError(
+            f"the attributes cannot be read for their SHA-256 check ({_one_line(exc)}); "
+            "the file is damaged."
+        ) from exc
+
+
 def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
-    schema = _attr(f, "schema") if "schema" in f.attrs else None
+    schema = _attr(f, "schema", required=False)
     minor = check_schema(schema, _attr(f, "schema_version"))
     if int(_attr(f, "complete")) != 1:
         raise IncompleteLibraryError(
@@ -109,7 +149,7 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
         raise LibraryCorruptError(
             f"root attribute `manifest` is not valid JSON ({exc}); the file is damaged."
         ) from None
-    if verify and manifest.pop(ATTRS_KEY, None) != _attrs_digest(f):
+    if verify and manifest.pop(ATTRS_KEY, None) != _checked_attrs_digest(f):
         raise LibraryCorruptError(
             "SHA-256 of the attributes does not match the manifest; the file is damaged."
         )

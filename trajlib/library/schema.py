@@ -38,11 +38,17 @@ Exceptions::
 
     TrajlibError
     └── LibraryError
-        └── LibraryFormatError (ValueError)   not a valid library of this schema
-            ├── LibraryCorruptError           truncated, unreadable or checksum mismatch
-            │   └── LibraryUnreadableError    cannot be opened as HDF5 at all
-            ├── SchemaVersionError            another schema or an unsupported major version
-            └── IncompleteLibraryError        the completeness flag is not set
+        ├── LibraryFormatError (ValueError)   not a valid library of this schema
+        │   ├── LibraryCorruptError           damaged: HDF5 metadata or data unreadable,
+        │   │   │                             Fletcher32 or SHA-256 mismatch
+        │   │   └── LibraryUnreadableError    cannot be opened as HDF5 at all
+        │   ├── SchemaVersionError            another schema or an unsupported major version
+        │   └── IncompleteLibraryError        the completeness flag is not set
+        └── LibraryWriteError (OSError)       the file could not be written (disk full, I/O
+                                              error) or did not read back as written
+
+Every error that HDF5 (through h5py) raises while a file is read becomes a
+LibraryCorruptError: a reader sees only this tree, never a bare RuntimeError or KeyError.
 """
 
 from __future__ import annotations
@@ -76,6 +82,7 @@ __all__ = [
     "LibraryUnreadableError",
     "SchemaVersionError",
     "IncompleteLibraryError",
+    "LibraryWriteError",
     "SUPPORTED_MAJOR",
     "MARGIN_UNITS",
     "check_schema",
@@ -193,7 +200,8 @@ class LibraryFormatError(LibraryError, ValueError):
 
 
 class LibraryCorruptError(LibraryFormatError):
-    """Truncated or unreadable HDF5, a Fletcher32 failure or a SHA-256 mismatch."""
+    """A damaged file: HDF5 metadata or data that cannot be read (object headers, B-trees,
+    attribute storage, chunks), a Fletcher32 failure or a SHA-256 mismatch."""
 
 
 class LibraryUnreadableError(LibraryCorruptError):
@@ -206,6 +214,17 @@ class SchemaVersionError(LibraryFormatError):
 
 class IncompleteLibraryError(LibraryFormatError):
     """The root attribute ``complete`` is not set: the writer did not finish."""
+
+
+class LibraryWriteError(LibraryError, OSError):
+    """The library could not be written: disk full, an I/O error, or a file that does not
+    read back as written. The file at the target path, if any, is left as it was, and no
+    temporary file is left behind."""
+
+
+def _one_line(exc: BaseException) -> str:
+    """``Type: message`` of an exception on one line (HDF5's messages span several)."""
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
 
 
 def check_schema(schema: object, version: object) -> int:

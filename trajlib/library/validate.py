@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from ..model.errors import ParameterError
 from .read import read_library
 from .schema import (
     ERROR_CHANNELS,
+    LibraryCorruptError,
     LibraryError,
-    LibraryUnreadableError,
+    _one_line,
 )
 
 __all__ = [
@@ -21,6 +24,20 @@ __all__ = [
 ]
 
 # --- validator ---------------------------------------------------------------------------
+
+
+def _check_number(name: str, value: object, lo: float, hi: float, reason: str) -> None:
+    """Raise ParameterError unless ``value`` is a finite real number (not a bool) with
+    ``lo <= value <= hi`` (``lo < value`` if ``lo`` is 0 and ``hi`` infinite)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ParameterError(name, value, reason)
+    try:
+        v = float(value)
+    except OverflowError:  # an int beyond the float range
+        raise ParameterError(name, value, reason) from None
+    positive = lo == 0 and hi == math.inf
+    if not (math.isfinite(v) and lo <= v <= hi) or (positive and v == 0):
+        raise ParameterError(name, value, reason)
 
 
 @dataclass(frozen=True)
@@ -35,8 +52,10 @@ class ValidationReport:
     summary : dict
         Coverage and held-out statistics (JSON-able).
     readable : bool
-        False if the file is missing or cannot be opened as HDF5 at all (then
-        ``problems`` holds that one error); True if it opened, whatever else failed.
+        False if the file is missing, cannot be opened as HDF5, or is damaged (any
+        :class:`LibraryCorruptError`: unreadable HDF5 metadata or data, a checksum
+        mismatch); then ``problems`` holds that one error. True if it read as a library
+        of this schema, whatever else failed.
     """
 
     path: str
@@ -64,24 +83,33 @@ def validate_library(
     min_converged : float
         Fraction of entries that must have converged, in [0, 1].
     max_residual : float, optional
-        Largest acceptable collocation residual of a converged entry; default the
-        solver tolerance recorded in the grid spec.
+        Largest acceptable collocation residual of a converged entry, > 0 and finite;
+        default the solver tolerance recorded in the grid spec.
     require_heldout : bool
         Report a missing or empty held-out check as a problem.
 
     Returns
     -------
     ValidationReport
-        Never raises for a bad file: every failure is a listed problem.
+        Never raises for a bad file: every failure is a listed problem, on one line.
+
+    Raises
+    ------
+    ParameterError
+        If ``min_converged`` is not a number in [0, 1] or ``max_residual`` is not a
+        finite number > 0 (booleans, NaN and infinities included).
     """
+    _check_number("min_converged", min_converged, 0.0, 1.0, "must be a fraction in [0, 1]")
+    if max_residual is not None:
+        _check_number("max_residual", max_residual, 0.0, math.inf, "must be finite and > 0")
     problems: list[str] = []
     summary: dict[str, Any] = {}
     try:
         lib = read_library(path, verify=True)
-    except (LibraryUnreadableError, OSError) as exc:
-        return ValidationReport(str(path), (f"{type(exc).__name__}: {exc}",), summary, False)
+    except (LibraryCorruptError, OSError) as exc:
+        return ValidationReport(str(path), (_one_line(exc),), summary, False)
     except LibraryError as exc:
-        return ValidationReport(str(path), (f"{type(exc).__name__}: {exc}",), summary)
+        return ValidationReport(str(path), (_one_line(exc),), summary)
     conv = lib.converged
     n = int(conv.size)
     res = lib.records["max_residual"][conv]
