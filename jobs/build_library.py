@@ -11,10 +11,13 @@ Usage::
 SPEC is a TOML file or a preset name (``default``, ``large``; default ``default``). The
 build keeps finished shards in ``PATH.parts/`` and resumes from them; it publishes PATH
 atomically, removes the work directory when done, and then validates what it published.
+A library in which no entry converged is not published without ``--force``.
 Exit codes: 0 success, 1 validation found problems (also after a build: the library is
-published but, e.g., too few entries converged), 2 usage, 3 bad spec or work directory,
-4 unreadable library (missing, not HDF5, truncated) or I/O error, 5 a missing optional
-dependency, 130 interrupted.
+published but, e.g., too few entries converged; or nothing converged and it was not
+published), 2 usage, 3 bad spec, bad option value or work directory, 4 unreadable or
+damaged library (missing, not HDF5, truncated, damaged metadata, checksum mismatch) or
+I/O error (a full disk), 5 a missing optional dependency, 130 interrupted. Every error is
+one line on stderr.
 """
 
 from __future__ import annotations
@@ -30,14 +33,22 @@ from pathlib import Path
 
 import numpy as np
 
-from trajlib import LibraryError, read_library, validate_library, write_library
+from trajlib import (
+    LibraryError,
+    ParameterError,
+    TrajlibError,
+    read_library,
+    validate_library,
+    write_library,
+)
 
 from .assemble import DEFAULT_FRESH_SEED, build_library_object, check_fresh_points
 from .execute import MissingExtraError, run_shards
 from .grid import GridSpec, GridSpecError, load_spec, parse_spec, spec_digest
-from .shards import ShardStore, WorkDirError, plan_grid, plan_heldout
+from .options import OptionError, check_out_path, check_scheduler_address, check_workers
+from .shards import ShardStore, WorkDirError, plan_grid, plan_heldout, work_dir_spec
 
-__all__ = ["main", "build", "BuildReport"]
+__all__ = ["main", "build", "BuildReport", "NothingConvergedError"]
 
 EXIT_OK = 0
 EXIT_INVALID = 1
@@ -47,6 +58,10 @@ EXIT_LIBRARY = 4
 EXIT_MISSING_EXTRA = 5
 EXIT_INTERRUPTED = 130
 PARTS_SUFFIX = ".parts"
+
+
+class NothingConvergedError(TrajlibError):
+    """No entry of a built library converged; it is published only with ``force``."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +81,10 @@ class BuildReport:
     wall_time : float
         s.
     up_to_date : bool
-        The output already held a complete library of this spec; nothing was done.
+        The output already held a complete library of this spec; nothing was solved.
+    removed_parts : bool
+        A work directory left by the finished build of the library at the output (a
+        kill after the final rename, or ``keep_parts``) was removed.
     """
 
     path: Path
@@ -76,6 +94,7 @@ class BuildReport:
     resumed_shards: int
     wall_time: float
     up_to_date: bool = False
+    removed_parts: bool = False
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -91,12 +110,32 @@ def _progress(total: int, initial: int, enabled: bool):
     )
 
 
-def _up_to_date(out: Path, spec: GridSpec) -> bool:
+def _published_spec(out: Path) -> str | None:
+    """Spec SHA-256 of the complete, intact library at ``out``; ``None`` if there is none.
+
+    A missing, damaged or incomplete file is no library: a build replaces it.
+    """
     try:
         lib = read_library(out, verify=True)
     except (LibraryError, OSError):
+        return None
+    return spec_digest(lib.grid_spec) if isinstance(lib.grid_spec, dict) else None
+
+
+def _remove_finished_parts(parts: Path, published: str) -> bool:
+    """Remove ``parts`` if its shards are those of the published library (spec ``published``).
+
+    Such a work directory is what a finished build leaves when it is killed after its
+    final rename, or run with ``keep_parts``: everything in it is in the library. Shards
+    of another spec (an unfinished build) are kept.
+    """
+    try:
+        finished = parts.is_dir() and work_dir_spec(parts) == published
+    except WorkDirError:  # unreadable: the build that uses it reports that
         return False
-    return spec_digest(lib.grid_spec) == spec.sha256
+    if finished:
+        shutil.rmtree(parts)
+    return finished
 
 
 def build(
@@ -120,30 +159,54 @@ def build(
     workers : int
         Local worker processes (1: in this process).
     scheduler : str, optional
-        Dask distributed scheduler address; overrides ``workers``.
+        Dask distributed scheduler address (``tcp://host:8786``); overrides ``workers``.
     progress : bool
         Show a tqdm progress bar (rate and ETA).
     restart : bool
         Discard finished shards of an earlier run.
     force : bool
-        Rebuild even if ``out`` already holds a complete library of this spec.
+        Rebuild even if ``out`` already holds a complete library of this spec; publish
+        the library even if no entry converged.
     keep_parts : bool
-        Keep the work directory of shard files after publishing.
+        Keep the work directory of shard files after publishing (and on an up-to-date
+        rerun; without it, that rerun removes a finished build's work directory).
 
     Returns
     -------
     BuildReport
+
+    Raises
+    ------
+    OptionError
+        A bad ``out``, ``workers`` or ``scheduler``, before anything is read or solved.
+    WorkDirError
+        ``out.parts`` holds shards of another, unfinished spec.
+    NothingConvergedError
+        No entry converged and ``force`` is not set: nothing is published, ``out`` is
+        unchanged and the shards are kept (a rerun with ``force`` publishes them).
+    LibraryWriteError
+        The library could not be written (e.g. a full disk); ``out`` is unchanged.
     """
     t0 = time.perf_counter()
-    out = Path(out)
+    out = check_out_path(out)
+    check_workers(workers)
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     out.parent.mkdir(parents=True, exist_ok=True)
     parts = out.with_name(out.name + PARTS_SUFFIX)
     grid_tasks, held_tasks = plan_grid(spec), plan_heldout(spec)
     tasks = grid_tasks + held_tasks
     n_grid = sum(t.ids.size for t in grid_tasks)
     n_held = sum(t.ids.size for t in held_tasks)
-    if not force and not restart and out.exists() and _up_to_date(out, spec):
-        return BuildReport(out, n_grid, n_held, 0, 0, time.perf_counter() - t0, up_to_date=True)
+    published = _published_spec(out) if out.exists() else None
+    if not force and not restart and published == spec.sha256:
+        removed = not keep_parts and _remove_finished_parts(parts, published)
+        elapsed = time.perf_counter() - t0
+        return BuildReport(
+            out, n_grid, n_held, 0, 0, elapsed, up_to_date=True, removed_parts=removed
+        )
+    if published is not None and published != spec.sha256:
+        _remove_finished_parts(parts, published)  # another spec's finished build
     if restart and parts.exists():
         shutil.rmtree(parts)
     store = ShardStore(parts, spec)
@@ -172,6 +235,12 @@ def build(
         if close is not None:
             close()
     lib = build_library_object(spec, [(t, results[t.name]) for t in tasks])
+    if not force and not lib.converged.any():
+        raise NothingConvergedError(
+            f"none of the {lib.converged.size} entries converged, so the library was not "
+            f"published ({str(out)!r} is unchanged); the shards are kept in {str(parts)!r}: "
+            "fix the spec and rerun with --restart, or rerun with --force to publish it."
+        )
     write_library(out, lib)
     if not keep_parts:
         shutil.rmtree(parts, ignore_errors=True)
@@ -186,13 +255,17 @@ def _parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
     b = sub.add_parser("build", help="build or resume a library")
     b.add_argument("spec", nargs="?", default="default", help="TOML grid spec or preset name")
-    b.add_argument("--out", "-o", required=True, type=Path, help="output HDF5 file")
+    b.add_argument("--out", "-o", required=True, help="output HDF5 file")
     b.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     b.add_argument("--workers", "-j", type=int, default=os.cpu_count() or 1, help="local processes")
     b.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler address")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.add_argument("--restart", action="store_true", help="discard shards of an earlier run")
-    b.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    b.add_argument(
+        "--force",
+        action="store_true",
+        help="rebuild even if up to date; publish even if no entry converged",
+    )
     b.add_argument("--keep-parts", action="store_true", help="keep the shard files")
     v = sub.add_parser("validate", help="check a library file; non-zero exit on any problem")
     v.add_argument("path", type=Path)
@@ -220,7 +293,7 @@ def _print_problems(problems) -> None:
 
 def _fresh_check(path: Path, n: int, seed: int) -> dict:
     if n < 1 or seed < 0:
-        raise GridSpecError(f"`--check-heldout` must be >= 1 and `--seed` >= 0, got {n}, {seed}.")
+        raise OptionError(f"`--check-heldout` must be >= 1 and `--seed` >= 0, got {n}, {seed}.")
     lib = read_library(path)
     chk = check_fresh_points(parse_spec(lib.grid_spec), lib, n, seed)
     return {
@@ -235,9 +308,13 @@ def _fresh_check(path: Path, n: int, seed: int) -> dict:
 
 
 def _validate(args) -> int:
-    rep = validate_library(
-        args.path, min_converged=args.min_converged, max_residual=args.max_residual
-    )
+    try:
+        rep = validate_library(
+            args.path, min_converged=args.min_converged, max_residual=args.max_residual
+        )
+    except ParameterError as exc:  # validate_library's own check, named as the option
+        option = "--" + exc.field.replace("_", "-")
+        raise OptionError(f"`{option}` {exc.reason}, but got {exc.value!r}.") from exc
     if rep.readable and args.check_heldout:
         rep.summary["fresh_check"] = _fresh_check(args.path, args.check_heldout, args.seed)
     if args.json:
@@ -264,8 +341,6 @@ def _validate(args) -> int:
 
 def _build(args) -> int:
     spec = load_spec(args.spec, args.overrides)
-    if args.workers < 1:
-        raise GridSpecError(f"`--workers` must be >= 1, but got {args.workers}.")
     progress = not args.no_progress and sys.stderr.isatty()
     rep = build(
         spec,
@@ -279,6 +354,8 @@ def _build(args) -> int:
     )
     if rep.up_to_date:
         print(f"{rep.path}: already a complete library of this spec (use --force to rebuild)")
+        if rep.removed_parts:
+            print(f"{rep.path}{PARTS_SUFFIX}: removed (the finished build's work directory)")
     else:
         rate = rep.solved / rep.wall_time if rep.wall_time > 0 else float("nan")
         print(
@@ -303,6 +380,11 @@ def _build(args) -> int:
     return EXIT_OK
 
 
+def _error(text: object) -> None:
+    """One line on stderr (HDF5 and OS messages can span several)."""
+    print(f"hopper-library: {' '.join(str(text).split())}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``hopper-library``; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -313,14 +395,17 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(load_spec(args.spec, args.overrides).to_dict(), indent=1))
             return EXIT_OK
         return _build(args)
-    except (GridSpecError, WorkDirError) as exc:
-        print(f"hopper-library: {exc}", file=sys.stderr)
+    except (GridSpecError, WorkDirError, OptionError) as exc:
+        _error(exc)
         return EXIT_SPEC
+    except NothingConvergedError as exc:
+        _error(exc)
+        return EXIT_INVALID
     except MissingExtraError as exc:
-        print(f"hopper-library: {exc}", file=sys.stderr)
+        _error(exc)
         return EXIT_MISSING_EXTRA
     except (LibraryError, OSError) as exc:
-        print(f"hopper-library: {type(exc).__name__}: {exc}", file=sys.stderr)
+        _error(f"{type(exc).__name__}: {exc}")
         return EXIT_LIBRARY
     except KeyboardInterrupt:
         print(

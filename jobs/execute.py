@@ -14,6 +14,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from trajlib import TrajlibError
 
 from .grid import GridSpec
+from .options import check_scheduler_address
 from .shards import ShardTask
 from .solve import solve_shard
 
@@ -90,12 +91,16 @@ def run_shards(
 
     Raises
     ------
+    OptionError
+        If ``scheduler`` is not a valid address (checked before anything connects).
     MissingExtraError
         If ``scheduler`` is given but Dask distributed is not installed.
     """
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     if not tasks:
         return iter(())
-    if scheduler:
+    if scheduler is not None:
         return _dask(spec, tasks, scheduler)
     if workers <= 1:
         return _serial(spec, tasks)

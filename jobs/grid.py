@@ -29,6 +29,7 @@ import copy
 import hashlib
 import json
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, fields
 from importlib import resources
@@ -323,9 +324,15 @@ def _table(raw: dict, key: str) -> dict:
 
 def _number(value: Any, key: str) -> float:
     """A finite real number (not a bool, not a string), else GridSpecError naming ``key``."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, int | float):
         raise GridSpecError(f"`{key}` is expected to be a finite number, but got {value!r}.")
-    return float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond the float range
+        v = math.inf
+    if not math.isfinite(v):
+        raise GridSpecError(f"`{key}` is expected to be a finite number, but got {value!r}.")
+    return v
 
 
 def _integer(value: Any, key: str, lo: int) -> int:
@@ -370,10 +377,11 @@ def _axis(name: str, raw: Any) -> AxisSpec:
         stop = _number(raw["stop"], f"axes.{name}.stop")
         count = _integer(raw["count"], f"axes.{name}.count", MIN_AXIS_POINTS)
         values = np.linspace(start, stop, count).tolist()
-    try:
-        arr = np.asarray(values, dtype=float)
-    except (TypeError, ValueError):
-        raise GridSpecError(f"`axes.{name}.values` must be numbers, but got {values!r}.") from None
+    if not isinstance(values, list):
+        raise GridSpecError(
+            f"`axes.{name}.values` is expected to be a list of numbers, but got {values!r}."
+        )
+    arr = np.array([_number(v, f"axes.{name}.values[{i}]") for i, v in enumerate(values)])
     if arr.ndim != 1 or arr.size < 2:
         raise GridSpecError(
             f"`axes.{name}` is expected to have 2 or more values, but has {arr.size}; "
@@ -386,8 +394,49 @@ def _axis(name: str, raw: Any) -> AxisSpec:
     return AxisSpec(name, tuple(float(x) for x in arr), units)
 
 
+def _input_ranges(params: HopperParams) -> dict[str, tuple[Any, str]]:
+    """Inputs with a range of their own: name → (test of one value, the allowed range).
+
+    A value outside its range makes every problem it is in invalid, whatever the other
+    inputs are, so the spec is refused before any solve. Ranges that depend on several
+    inputs (an upward touchdown speed from ``dl``, ``dx`` and ``gamma``) are left to the
+    per-point check, which records them as failed entries.
+    """
+    return {
+        "gamma": (lambda v: abs(v) < math.pi / 2, "in (-pi/2, pi/2) rad (the foot below the hip)"),
+        "dy": (lambda v: v < 0, "< 0 m/s (falling at touchdown)"),
+        "T": (lambda v: v > 0, "> 0 s"),
+        "gait_apex": (
+            lambda v: v > params.l0,
+            f"> params.l0 = {params.l0:g} m (the apex of the CoM must clear the rest leg length)",
+        ),
+    }
+
+
+def _check_range(name: str, values, key: str, params: HopperParams) -> None:
+    """Refuse a constant or axis of input ``name`` with a value outside its own range."""
+    test, allowed = _input_ranges(params).get(name, (None, ""))
+    if test is None:
+        return
+    bad = [v for v in values if not test(v)]
+    if len(values) == 1 and bad:
+        raise GridSpecError(f"`{key}` must be {allowed}, but got {values[0]!r}.")
+    if bad:
+        raise GridSpecError(
+            f"`{key}` must all be {allowed}, but got {list(values)} ({bad[0]!r} is not)."
+        )
+
+
 def _build(cls, raw: dict, key: str):
-    """``cls(**raw)``; any rejection becomes a GridSpecError naming ``key.<field>``."""
+    """``cls(**raw)``; any rejection becomes a GridSpecError naming ``key.<field>``.
+
+    No field of these dataclasses is a flag, so a boolean is refused here (the core's
+    ``float(value)`` would take ``true`` as 1.0), and so is an integer beyond the float
+    range (which the core's ``float(value)`` cannot convert).
+    """
+    for k, v in raw.items():
+        if isinstance(v, bool) or (isinstance(v, int) and abs(v) > sys.float_info.max):
+            raise GridSpecError(f"`{key}.{k}` is expected to be a finite number, but got {v!r}.")
     try:
         return cls(**raw)
     except ParameterError as exc:
@@ -437,6 +486,10 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
         if k in axes_raw:
             raise GridSpecError(f"`{k}` is both an axis and a constant.")
         constants[k] = _number(v, f"constants.{k}")
+    for k, v in constants.items():
+        _check_range(k, [v], f"constants.{k}", params)
+    for a in axes:
+        _check_range(a.name, a.values, f"axes.{a.name}.values", params)
     given = set(constants) | set(axes_raw)
     for k in ("gamma", "dx"):
         if k not in given:
@@ -498,14 +551,23 @@ def load_spec(source: str | Path | None = None, overrides: list[str] | None = No
     Raises
     ------
     GridSpecError
-        For a missing file, bad TOML or an invalid spec.
+        For a missing or unreadable file, one that is not UTF-8 TOML, or an invalid spec.
     """
     source = "default" if source is None else source
     path = preset_path(str(source)) if str(source) in PRESETS else Path(source)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise GridSpecError(f"no grid spec at {str(path)!r} (presets: {PRESETS}).") from None
+    except UnicodeDecodeError as exc:
+        raise GridSpecError(
+            f"{str(path)!r} is not a TOML grid spec: not UTF-8 text ({exc.reason} at byte "
+            f"{exc.start})."
+        ) from None
+    except OSError as exc:  # a directory, no permission, ...
+        raise GridSpecError(
+            f"cannot read the grid spec {str(path)!r}: {exc.strerror or exc}."
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise GridSpecError(f"{str(path)!r} is not valid TOML: {exc}") from None
     return parse_spec(apply_overrides(raw, overrides or []))

@@ -33,6 +33,7 @@ __all__ = [
     "plan_heldout",
     "heldout_points",
     "ShardStore",
+    "work_dir_spec",
     "GRID",
     "HELDOUT",
 ]
@@ -164,6 +165,29 @@ def _atomic_write(path: Path, write) -> None:
     atomic_publish(path, to_file)
 
 
+def work_dir_spec(directory: str | os.PathLike) -> str | None:
+    """SHA-256 of the grid spec whose shards a work directory holds; ``None`` if it has none.
+
+    Raises
+    ------
+    WorkDirError
+        If its ``spec.json`` cannot be read.
+    """
+    spec_file = Path(directory) / SPEC_FILE
+    if not spec_file.exists():
+        return None
+    try:
+        stored = json.loads(spec_file.read_text())["sha256"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise WorkDirError(
+            f"{str(spec_file)!r} is unreadable ({type(exc).__name__}: {exc}); "
+            "remove the work directory."
+        ) from None
+    if not isinstance(stored, str):
+        raise WorkDirError(f"{str(spec_file)!r} names no spec; remove the work directory.")
+    return stored
+
+
 class ShardStore:
     """Finished shard results of one spec in a work directory.
 
@@ -184,13 +208,8 @@ class ShardStore:
         self.spec = spec
         self.dir.mkdir(parents=True, exist_ok=True)
         spec_file = self.dir / SPEC_FILE
-        if spec_file.exists():
-            try:
-                stored = json.loads(spec_file.read_text())["sha256"]
-            except (ValueError, KeyError) as exc:
-                raise WorkDirError(
-                    f"{str(spec_file)!r} is unreadable ({exc}); remove the work directory."
-                ) from None
+        stored = work_dir_spec(self.dir)
+        if stored is not None:
             if stored != spec.sha256:
                 raise WorkDirError(
                     f"work directory {str(self.dir)!r} holds shards of another grid spec "

@@ -49,9 +49,10 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "jobs.build_library", *args]
 
 
-def _build_tiny(out: Path, *overrides: str, workers: int = 1) -> int:
+def _build_tiny(out: Path, *overrides: str, workers: int = 1, force: bool = False) -> int:
     """``hopper-library build`` of the tiny spec in-process, with ``--set`` overrides."""
     args = ["build", str(TINY), "--out", str(out), "-j", str(workers), "--no-progress"]
+    args += ["--force"] if force else []
     return main([*args, *(a for o in overrides for a in ("--set", o))])
 
 
@@ -212,7 +213,8 @@ def test_solve_that_raises_is_a_recorded_failure(tmp_path):
 
 def test_solve_past_its_time_limit_is_a_recorded_failure(tmp_path):
     out = tmp_path / "timeout.h5"
-    code = _build_tiny(out, "solver.time_limit=1e-6", workers=2)
+    # Nothing converges: published for inspection only with --force.
+    code = _build_tiny(out, "solver.time_limit=1e-6", workers=2, force=True)
     assert code == EXIT_INVALID
     lib = read_library(out)
     assert np.all(lib.records["status"] == SolveStatus.TIMEOUT)
@@ -258,13 +260,20 @@ def test_validate_command_and_spec_errors(reference, tmp_path):
 
 
 def test_build_that_converges_nothing_exits_invalid(tmp_path, capsys):
-    # γ = 1.6 rad is beyond the leg's reach of a valid stance: no entry converges.
+    # A time limit no solve can meet: no entry converges.
     out = tmp_path / "none.h5"
-    code = _build_tiny(out, "axes.gamma.values=[1.6, 1.7]")
+    code = _build_tiny(out, "solver.time_limit=1e-6")
     err = capsys.readouterr().err
     assert code == EXIT_INVALID
-    assert "only 0 of 8 entries converged" in err and "fails validation" in err
-    assert out.exists()  # published for inspection, but not passed
+    assert "none of the 12 entries converged" in err and "not published" in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+    # --force publishes it for inspection, from the kept shards, and validation fails.
+    code = _build_tiny(out, "solver.time_limit=1e-6", force=True)
+    std, err = capsys.readouterr()
+    assert code == EXIT_INVALID and "solved 0 " in std
+    assert "only 0 of 12 entries converged" in err and "fails validation" in err
+    assert out.exists() and not read_library(out).converged.any()
 
 
 @pytest.mark.parametrize(
