@@ -156,13 +156,21 @@ def plan_heldout(spec: GridSpec) -> list[ShardTask]:
 
 
 def _atomic_write(path: Path, write) -> None:
-    """Write through an open binary handle, published by :func:`trajlib.atomic_publish`."""
+    """Write through an open binary handle, published by :func:`trajlib.atomic_publish`.
+
+    An OSError (a full disk) leaves no temporary and is re-raised naming ``path``.
+    """
 
     def to_file(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
             write(fh)
 
-    atomic_publish(path, to_file)
+    try:
+        atomic_publish(path, to_file)
+    except OSError as exc:
+        if exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
 
 
 def work_dir_spec(directory: str | os.PathLike) -> str | None:
