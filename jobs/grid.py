@@ -413,14 +413,14 @@ def _input_ranges(params: HopperParams) -> dict[str, tuple[Any, str]]:
     }
 
 
-def _check_range(name: str, values, key: str, params: HopperParams) -> None:
+def _check_range(name: str, values, key: str, params: HopperParams, note: str = "") -> None:
     """Refuse a constant or axis of input ``name`` with a value outside its own range."""
     test, allowed = _input_ranges(params).get(name, (None, ""))
     if test is None:
         return
     bad = [v for v in values if not test(v)]
     if len(values) == 1 and bad:
-        raise GridSpecError(f"`{key}` must be {allowed}, but got {values[0]!r}.")
+        raise GridSpecError(f"`{key}` must be {allowed}, but got {values[0]!r}{note}.")
     if bad:
         raise GridSpecError(
             f"`{key}` must all be {allowed}, but got {list(values)} ({bad[0]!r} is not)."
@@ -488,6 +488,9 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
         constants[k] = _number(v, f"constants.{k}")
     for k, v in constants.items():
         _check_range(k, [v], f"constants.{k}", params)
+    for k, default in INPUTS.items():
+        if default.default is not None and k not in constants and k not in axes_raw:
+            _check_range(k, [default.default], f"constants.{k}", params, " (its default)")
     for a in axes:
         _check_range(a.name, a.values, f"axes.{a.name}.values", params)
     given = set(constants) | set(axes_raw)

@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import h5py
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY, EXIT_OK, EXIT_SPEC, build
-from jobs.grid import load_spec
+from jobs.grid import GridSpecError, apply_overrides, load_spec, parse_spec
 from jobs.shards import ShardStore
 from trajlib import ParameterError
 from trajlib.library import (
@@ -372,6 +373,23 @@ def test_unphysical_constant_is_refused_before_any_solve(finished, tmp_path):
     proc = _cli(*_build_args(out, "--set", "constants.gait_apex=-0.8"))
     _one_line_error(proc, EXIT_SPEC, "`constants.gait_apex`", "> params.l0 = 0.5 m", "-0.8")
     assert out.read_bytes() == good and sorted(p.name for p in tmp_path.iterdir()) == [out.name]
+
+
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("params.l0=0.9", "`constants.gait_apex` must be > params.l0 = 0.9 m"),  # its default 0.8
+        ("axes.gamma.values=[0.07, 1.6]", "`axes.gamma.values` must all be in (-pi/2, pi/2)"),
+        ("constants.T=0", "`constants.T` must be > 0 s, but got 0.0"),
+    ],
+)
+def test_inputs_outside_their_own_range_are_refused(override, needle):
+    raw = tomllib.loads(TINY.read_text())
+    del raw["constants"]["gait_apex"]  # so that the default applies
+    raw["params"] = {"l_min": 0.3}
+    with pytest.raises(GridSpecError) as info:
+        parse_spec(apply_overrides(raw, [override]))
+    assert needle in str(info.value)
 
 
 def test_nothing_converged_does_not_replace_a_good_library(finished, tmp_path):
