@@ -33,6 +33,7 @@ __all__ = [
     "plan_heldout",
     "heldout_points",
     "ShardStore",
+    "work_dir_spec",
     "GRID",
     "HELDOUT",
 ]
@@ -155,13 +156,44 @@ def plan_heldout(spec: GridSpec) -> list[ShardTask]:
 
 
 def _atomic_write(path: Path, write) -> None:
-    """Write through an open binary handle, published by :func:`trajlib.atomic_publish`."""
+    """Write through an open binary handle, published by :func:`trajlib.atomic_publish`.
+
+    An OSError (a full disk) leaves no temporary and is re-raised naming ``path``.
+    """
 
     def to_file(tmp: Path) -> None:
         with open(tmp, "wb") as fh:
             write(fh)
 
-    atomic_publish(path, to_file)
+    try:
+        atomic_publish(path, to_file)
+    except OSError as exc:
+        if exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
+
+
+def work_dir_spec(directory: str | os.PathLike) -> str | None:
+    """SHA-256 of the grid spec whose shards a work directory holds; ``None`` if it has none.
+
+    Raises
+    ------
+    WorkDirError
+        If its ``spec.json`` cannot be read.
+    """
+    spec_file = Path(directory) / SPEC_FILE
+    if not spec_file.exists():
+        return None
+    try:
+        stored = json.loads(spec_file.read_text())["sha256"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise WorkDirError(
+            f"{str(spec_file)!r} is unreadable ({type(exc).__name__}: {exc}); "
+            "remove the work directory."
+        ) from None
+    if not isinstance(stored, str):
+        raise WorkDirError(f"{str(spec_file)!r} names no spec; remove the work directory.")
+    return stored
 
 
 class ShardStore:
@@ -184,13 +216,8 @@ class ShardStore:
         self.spec = spec
         self.dir.mkdir(parents=True, exist_ok=True)
         spec_file = self.dir / SPEC_FILE
-        if spec_file.exists():
-            try:
-                stored = json.loads(spec_file.read_text())["sha256"]
-            except (ValueError, KeyError) as exc:
-                raise WorkDirError(
-                    f"{str(spec_file)!r} is unreadable ({exc}); remove the work directory."
-                ) from None
+        stored = work_dir_spec(self.dir)
+        if stored is not None:
             if stored != spec.sha256:
                 raise WorkDirError(
                     f"work directory {str(self.dir)!r} holds shards of another grid spec "

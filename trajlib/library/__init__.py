@@ -74,6 +74,7 @@ from .schema import (
     LibraryError,
     LibraryFormatError,
     LibraryUnreadableError,
+    LibraryWriteError,
     SchemaVersionError,
     check_schema,
 )
@@ -111,6 +112,7 @@ __all__ = [
     "LibraryUnreadableError",
     "SchemaVersionError",
     "IncompleteLibraryError",
+    "LibraryWriteError",
     "SUPPORTED_MAJOR",
     "MARGIN_UNITS",
     "check_schema",
