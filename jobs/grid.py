@@ -41,18 +41,17 @@ import numpy as np
 from trajlib import (
     CONVENTIONS,
     DEFAULT_TIME_SAMPLES,
-    AttitudeTarget,
+    STANCE_INPUTS,
     ConventionError,
-    GaitTarget,
     HopperParams,
     IllPosedProblemError,
+    InputSpec,
     ParameterError,
     SolverOptions,
     StanceCost,
     StanceProblem,
-    TouchdownState,
     TrajlibError,
-    stance_boundary,
+    problem_from_inputs,
 )
 
 __all__ = [
@@ -83,36 +82,7 @@ class GridSpecError(TrajlibError, ValueError):
     """A grid specification is invalid; the message names the key and the bad value."""
 
 
-@dataclass(frozen=True)
-class InputSpec:
-    """One input of the stance problem that a grid can vary.
-
-    Attributes
-    ----------
-    units : str
-    description : str
-    default : float or None
-        Value when neither an axis nor a constant; ``None`` means 'must be given' (or,
-        for ``T``, a free final time).
-    """
-
-    units: str
-    description: str
-    default: float | None = None
-
-
-INPUTS: dict[str, InputSpec] = {
-    "gamma": InputSpec("rad", "leg angle from the vertical at touchdown"),
-    "dx": InputSpec("m/s", "forward CoM speed at touchdown"),
-    "dl": InputSpec("m/s", "leg-length rate at touchdown (< 0); give this or dy"),
-    "dy": InputSpec("m/s", "vertical CoM speed at touchdown (< 0); give this or dl"),
-    "gait_dx": InputSpec("m/s", "liftoff target: forward speed", GaitTarget().dx),
-    "gait_apex": InputSpec("m", "liftoff target: apex height of the CoM", GaitTarget().apex),
-    "T": InputSpec("s", "fixed stance duration; absent means a free final time"),
-    "psi_T": InputSpec("rad", "attitude target: body angle at liftoff relative to touchdown", 0.0),
-    "dpsi_T": InputSpec("rad/s", "attitude target: body rate at liftoff", 0.0),
-    "dpsi0": InputSpec("rad/s", "body rate at touchdown", 0.0),
-}
+INPUTS = STANCE_INPUTS  # every input a grid can vary: trajlib.library.inputs owns them
 _TOP_KEYS = {
     "name",
     "description",
@@ -240,20 +210,8 @@ class GridSpec:
         trajlib.ParameterError
             If the inputs at this point are not a valid problem (e.g. ẏ ≥ 0).
         """
-        v = self.inputs(point)
-        gamma, dx = v["gamma"], v["dx"]
-        if "dl" in v:
-            # l̇ = −ẋ sin γ + ẏ cos γ at l = l0 (trajlib.model.coords).
-            dy = (v["dl"] + dx * math.sin(gamma)) / math.cos(gamma)
-        else:
-            dy = v["dy"]
-        gait = GaitTarget(dx=v["gait_dx"], apex=v["gait_apex"])
-        boundary = stance_boundary(
-            TouchdownState(gamma, dx, dy), self.params, gait, self.convention
-        )
-        attitude = AttitudeTarget(v["psi_T"], v["dpsi_T"]) if self.attitude else None
-        return StanceProblem(
-            boundary, self.params, self.cost, T=v.get("T"), attitude=attitude, dpsi0=v["dpsi0"]
+        return problem_from_inputs(
+            self.inputs(point), self.params, self.cost, self.convention, self.attitude
         )
 
 
