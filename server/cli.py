@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 EXIT_USAGE = 3
@@ -68,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         return EXIT_USAGE
     os.environ["HOPPER_LIBRARY"] = os.path.abspath(args.library)
+    # uvicorn drains on SIGTERM/SIGINT, then re-raises the signal to the handler that was
+    # installed before it: make that one return, so a clean shutdown exits 0.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: None)
     uvicorn.run(
         "server.app:app_from_env",
         factory=True,

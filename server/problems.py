@@ -97,6 +97,17 @@ def _domain(exc: Exception) -> tuple[str, dict]:
     return slug, extra
 
 
+_RANGE_ERRORS = ("greater_than_equal", "less_than_equal")
+
+
+def _is_grid_bound(error: dict) -> bool:
+    """A library axis of a grid-bounded point out of its range: the outside-grid problem."""
+    loc = [x for x in error.get("loc", ()) if x != "body"]
+    if error.get("type") not in _RANGE_ERRORS or len(loc) < 2:
+        return False
+    return loc[-2] == "point" and loc[0] in ("point", "queries")
+
+
 def _validation_problem(request: Request, exc: RequestValidationError) -> Response:
     errors = []
     for e in exc.errors()[:MAX_ERRORS]:
@@ -114,13 +125,16 @@ def _validation_problem(request: Request, exc: RequestValidationError) -> Respon
             item["allowed"] = str(e["ctx"].get("expected", ""))[: MAX_ECHO_CHARS * 4]
         errors.append(item)
     first = errors[0] if errors else {"field": "body", "message": "invalid request"}
+    slug = (
+        "outside-grid" if _is_grid_bound(exc.errors()[0] if errors else {}) else "invalid-request"
+    )
     detail = f"`{first['field']}`: {first['message']}"
     if "value" in first:
         detail += f", but got {first['value']!r}"
     if "allowed" in first:
         detail += f" (allowed: {first['allowed']})"
     return problem_response(
-        "invalid-request",
+        slug,
         detail,
         request.url.path,
         field=first["field"],

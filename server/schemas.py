@@ -19,7 +19,7 @@ import trajlib as tl
 
 __all__ = ["Schemas", "build_schemas", "Problem", "Health", "ChannelName", "AxisBounds"]
 
-STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)  # no "0.1" for 0.1
 MAX_PSI = math.pi  # rad, |ψ0|
 MAX_BODY_RATE = 50.0  # rad/s, |ψ̇0|
 MAX_LIFTOFF_SHIFT = 0.5  # rad, |δ| of the liftoff angle
