@@ -1,14 +1,22 @@
-"""Controllers of the simulated hopper: one interface, the PD baseline and the online BVP."""
+"""Controllers of the simulated hopper: one interface, the PD baseline, plan following and
+the online BVP controller built on it."""
 
 from .base import Controller, Observation
-from .bvp_controller import BVPController, BVPControllerConfig, FeedbackGains
+from .bvp_controller import BVPController, BVPControllerConfig
 from .pd import PDController, PDGains
+from .plans import FlightPlanRef, SampledPlan, StancePlan
+from .tracking import FeedbackGains, PlanTracker, TrackingConfig
 
 __all__ = [
     "Controller",
     "Observation",
     "PDController",
     "PDGains",
+    "PlanTracker",
+    "TrackingConfig",
+    "SampledPlan",
+    "StancePlan",
+    "FlightPlanRef",
     "BVPController",
     "BVPControllerConfig",
     "FeedbackGains",
