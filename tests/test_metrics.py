@@ -107,7 +107,9 @@ def test_jerk_of_the_measured_angle_is_noise_whatever_the_controller():
     for name, ctrl in (("pd", tl.PDController(p)), ("bvp", tl.BVPController(p))):
         rec = tl.simulate(ctrl, p, tl.SimConfig(hops=2), noise=noise, seed=3)
         assert rec.failure is None
-        stats[name] = tl.summarize(rec)["jerk_measured"]["stance"]
+        measured = tl.summarize(rec)["jerk_measured"]
+        assert measured["label"].startswith("noise-dominated")
+        stats[name] = measured["stance"]
         assert stats[name]["rms"] == pytest.approx(expect_rms, rel=0.1)
         # On the true state the same run is at least 3 orders of magnitude smoother.
         assert tl.summarize(rec)["jerk"]["stance"]["rms"] < 1e-3 * stats[name]["rms"]

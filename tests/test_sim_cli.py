@@ -12,6 +12,10 @@ def test_cli_writes_metrics_and_figures(tmp_path):
     assert status == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert set(m["runs"]) == {"pd", "bvp"} and m["jerk_ratio_flight_peak"] > 1
+    for run in m["runs"].values():
+        assert len(run["paper_jerk"]["touchdown"]["values"]) == 3
+        assert len(run["jumps"]["touchdown"]["dgamma"]["values"]) == 3
+        assert run["actuation"]["unloaded"] == 0 and "rms" in run["jerk"]["all"]
     assert len(list(tmp_path.glob("fig*_*.png"))) == 6
 
 

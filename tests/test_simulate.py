@@ -171,6 +171,8 @@ def test_record_round_trip(tmp_path):
     back = SimRecord.load(rec.save(tmp_path / "run.npz"))
     np.testing.assert_array_equal(back.state, rec.state)
     np.testing.assert_array_equal(back.u, rec.u)
+    np.testing.assert_array_equal(back.u_command, rec.u_command)
+    np.testing.assert_array_equal(back.actuation, rec.actuation)
     np.testing.assert_array_equal(back.t, rec.t)
     assert [e["kind"] for e in back.events] == [e["kind"] for e in rec.events]
     assert back.events[1]["row"] == rec.events[1]["row"]

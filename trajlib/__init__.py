@@ -124,6 +124,7 @@ from .planning import (
 from .sim import (
     DEFAULT_DT,
     FAILURE_REASONS,
+    Actuation,
     BVPController,
     BVPControllerConfig,
     ContactModel,
@@ -142,11 +143,13 @@ from .sim import (
     SimRecord,
     StancePlan,
     TrackingConfig,
+    actuation_stats,
     apex_map,
     apex_state,
     effort_stats,
     jerk_stats,
     leg_angle_jerk,
+    paper_jerk,
     phase_jumps,
     phase_table,
     return_map_analysis,
@@ -158,6 +161,8 @@ from .sim import (
 )
 
 __all__ = [
+    "Actuation",
+    "actuation_stats",
     "atomic_publish",
     "actuator_force",
     "apex_map",
@@ -233,6 +238,7 @@ __all__ = [
     "Observation",
     "optimal_free_time",
     "OutsideGridError",
+    "paper_jerk",
     "ParameterError",
     "passive_leg_force",
     "passive_stance_time",

@@ -33,11 +33,23 @@ liftoff test on it is armed only after it has exceeded N_on ("loading" → "load
 Resets: at touchdown l = l0, (l̇, γ̇) follow from the CoM velocity (the leg's own angular
 momentum J_leg γ̇ is absorbed by the ground), ψ and ψ̇ are kept and the foot is fixed at
 x_cm + l0 sin γ. At liftoff the CoM position and velocity follow from the leg state and the
-leg snaps to l0 (it is massless); γ, γ̇, ψ and ψ̇ are kept.
+leg snaps to l0 (it is massless); γ, γ̇, ψ and ψ̇ are kept. With
+``ContactModel(leg_momentum="body")`` both resets instead conserve the angular momentum
+of leg and body about the hip, J_leg γ̇ + I_b ψ̇, by passing the leg's J_leg γ̇ to (at
+touchdown) or from (at liftoff) the body's ψ̇; docs/conventions.md gives the argument for
+the default and the drift of each.
+
+**Actuation** (:func:`actuate`, :class:`Actuation`): the plant applies what the actuators
+and the contact can deliver, not whatever is commanded. The hip torque saturates at
+±τ_max; in stance F_act saturates so that the total leg force stays within ±F_max (the
+limit :class:`trajlib.HopperParams` defines); and the contact is unilateral: a command
+that would pull on the ground (N < 0) is not transmitted: the massless leg, unloaded, passes
+no force and no torque (F = τ = 0, so N = T = 0) for that step.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -45,13 +57,18 @@ import numpy as np
 
 from ..model.coords import cartesian_to_polar, polar_to_cartesian
 from ..model.dynamics import passive_leg_force
+from ..model.errors import ParameterError
 from ..model.flatness import stance_accelerations
 from ..model.params import HopperParams, check_positive
 
 __all__ = [
     "FLIGHT_DIM",
     "STANCE_DIM",
+    "LEG_MOMENTUM_MODELS",
+    "ACTUATION_FLAGS",
     "ContactModel",
+    "Actuation",
+    "actuate",
     "Guard",
     "Phase",
     "phase_table",
@@ -61,6 +78,8 @@ __all__ = [
     "foot_height",
     "touchdown_reset",
     "liftoff_reset",
+    "touchdown_reset_body",
+    "liftoff_reset_body",
     "mechanical_energy",
     "measure_flight",
     "measure_stance",
@@ -73,6 +92,13 @@ PHASE_CODES = {"ascent": 0, "descent": 1, "loading": 2, "loaded": 3}
 
 NORMAL_ON_FRACTION = 0.1  # of m·g: the normal force must exceed this to arm liftoff
 NORMAL_OFF_FRACTION = 0.01  # of m·g: liftoff when the normal force falls below this
+# who takes the leg's angular momentum J_leg γ̇ at a contact change (docs/conventions.md)
+LEG_MOMENTUM_MODELS = ("ground", "body")
+# of m·g: a normal force above −this is the round-off of a planned N = 0 (the consistent
+# plans start stance with F = τ = 0, which gives N ≈ −4e-16 N), not a pull on the ground
+PULL_TOLERANCE = 1e-9
+# bits of the per-step actuation flags in the record
+ACTUATION_FLAGS = {"F_act_saturated": 1, "tau_saturated": 2, "unloaded": 4}
 
 
 @dataclass(frozen=True)
@@ -85,20 +111,84 @@ class ContactModel:
         Arming threshold as a fraction of m·g (dimensionless).
     normal_off : float
         Liftoff threshold as a fraction of m·g (dimensionless), below ``normal_on``.
+    leg_momentum : {"ground", "body"}
+        Who takes the leg's angular momentum J_leg γ̇ when the leg's inertia appears
+        (liftoff) or vanishes (touchdown): the ground (default; γ̇ and ψ̇ are kept at
+        liftoff) or the body (J_leg γ̇ + I_b ψ̇ is conserved through both resets).
     """
 
     normal_on: float = NORMAL_ON_FRACTION
     normal_off: float = NORMAL_OFF_FRACTION
+    leg_momentum: str = "ground"
 
     def __post_init__(self) -> None:
         on = check_positive("contact.normal_on", self.normal_on)
         off = check_positive("contact.normal_off", self.normal_off)
         if not off < on:
-            from ..model.errors import ParameterError
-
             raise ParameterError("contact.normal_off", off, f"must be < normal_on = {on}")
+        if self.leg_momentum not in LEG_MOMENTUM_MODELS:
+            raise ParameterError(
+                "contact.leg_momentum", self.leg_momentum, f"must be one of {LEG_MOMENTUM_MODELS}"
+            )
         object.__setattr__(self, "normal_on", on)
         object.__setattr__(self, "normal_off", off)
+
+
+@dataclass(frozen=True)
+class Actuation:
+    """What the plant does with a command (see :func:`actuate`).
+
+    Attributes
+    ----------
+    saturate : bool
+        Saturate the hip torque at ±τ_max and, in stance, F_act so that |F| ≤ F_max.
+    unilateral : bool
+        The ground cannot pull: a stance command giving N < 0 is not transmitted.
+    """
+
+    saturate: bool = True
+    unilateral: bool = True
+
+
+def actuate(contact: str, x, u, params: HopperParams, actuation: Actuation):
+    """The input the plant applies for a command, and which limits acted.
+
+    Parameters
+    ----------
+    contact : {"flight", "stance"}
+    x : sequence of float
+        The state at the start of the step, in ``contact``'s layout.
+    u : tuple of float
+        Commanded [F_act (N), τ (N·m)], actuator noise included.
+    params : HopperParams
+        Its ``tau_max`` (N·m) and ``F_max`` (N, on the total leg force) are the limits.
+    actuation : Actuation
+
+    Returns
+    -------
+    (F_act, τ), flags
+        The applied input, and the sum of the :data:`ACTUATION_FLAGS` bits that acted
+        (0: applied as commanded). F_act has no effect in flight and is passed on as is.
+    """
+    F_act, tau = u
+    flags = 0
+    if actuation.saturate:
+        lim = params.tau_max
+        if abs(tau) > lim:
+            tau, flags = math.copysign(lim, tau), ACTUATION_FLAGS["tau_saturated"]
+    if contact == "flight":
+        return (F_act, tau), flags
+    passive = passive_leg_force(x[0], x[2], params)
+    if actuation.saturate:
+        lo, hi = -params.F_max - passive, params.F_max - passive
+        if not lo <= F_act <= hi:
+            F_act = min(max(F_act, lo), hi)
+            flags |= ACTUATION_FLAGS["F_act_saturated"]
+    if actuation.unilateral:
+        _, n, _ = stance_forces(x, (F_act, tau), params)
+        if n < -PULL_TOLERANCE * params.m * params.g:
+            return (-passive, 0.0), flags | ACTUATION_FLAGS["unloaded"]
+    return (F_act, tau), flags
 
 
 # --- dynamics ---------------------------------------------------------------------------
@@ -306,6 +396,24 @@ def liftoff_reset(x, params: HopperParams):
     return (x[6] + float(rx), float(ry), float(dx), float(dy), x[1], x[3], x[4], x[5])
 
 
+def touchdown_reset_body(x, params: HopperParams):
+    """:func:`touchdown_reset` with the leg's momentum J_leg γ̇ passed to the body.
+
+    J_leg γ̇ + I_b ψ̇ before = I_b ψ̇ after (the stance leg is massless).
+    """
+    out = touchdown_reset(x, params)
+    return (*out[:5], x[7] + params.J_leg / params.I_b * x[5], out[6])
+
+
+def liftoff_reset_body(x, params: HopperParams):
+    """:func:`liftoff_reset` with the leg's new momentum J_leg γ̇ taken from the body.
+
+    I_b ψ̇ before = J_leg γ̇ + I_b ψ̇ after, γ̇ kept.
+    """
+    out = liftoff_reset(x, params)
+    return (*out[:7], x[5] - params.J_leg / params.I_b * x[3])
+
+
 def phase_table(params: HopperParams, contact: ContactModel | None = None) -> dict[str, Phase]:
     """The four phases with their dynamics, guards and resets.
 
@@ -317,8 +425,12 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
     """
     contact = contact or ContactModel()
     mg = params.m * params.g
-    touchdown = Guard("touchdown", foot_height, -1, "loading", touchdown_reset)
-    full_leg = Guard("liftoff", leg_extension, +1, "ascent", liftoff_reset)
+    if contact.leg_momentum == "body":
+        td_reset, lo_reset = touchdown_reset_body, liftoff_reset_body
+    else:
+        td_reset, lo_reset = touchdown_reset, liftoff_reset
+    touchdown = Guard("touchdown", foot_height, -1, "loading", td_reset)
+    full_leg = Guard("liftoff", leg_extension, +1, "ascent", lo_reset)
     return {
         "ascent": Phase(
             "ascent",
@@ -355,7 +467,7 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
                     _normal_force,
                     -1,
                     "ascent",
-                    liftoff_reset,
+                    lo_reset,
                     level=contact.normal_off * mg,
                     enabled=_extending,
                     input_driven=True,

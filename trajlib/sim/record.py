@@ -25,6 +25,8 @@ __all__ = [
 ]
 
 RECORD_SCHEMA_VERSION = 1
+# arrays a schema-1 file may lack (older runs): loaded as None, in this order
+_OPTIONAL_ARRAYS = ("measured_gamma", "u_command", "actuation")
 
 
 @dataclass
@@ -54,6 +56,12 @@ class SimRecord:
     measured_gamma : ndarray, shape (n,), optional
         The leg angle as the controller read it (measurement noise included), rad; NaN on
         the located event rows, which are never measured.
+    u_command : ndarray, shape (n, 2), optional
+        The input the controller asked for (actuator noise included), before the plant's
+        limits (:func:`trajlib.sim.phases.actuate`); ``u`` is what was applied.
+    actuation : ndarray of int8, shape (n,), optional
+        Per row, the sum of the :data:`trajlib.sim.phases.ACTUATION_FLAGS` bits that acted
+        on the input (0: applied as commanded).
     """
 
     t: np.ndarray
@@ -64,6 +72,8 @@ class SimRecord:
     failure: dict | None
     meta: dict
     measured_gamma: np.ndarray | None = None
+    u_command: np.ndarray | None = None
+    actuation: np.ndarray | None = None
 
     @property
     def params(self) -> HopperParams:
@@ -101,7 +111,7 @@ class SimRecord:
             event_state=np.array([e["state"] for e in self.events]).reshape(-1, FLIGHT_DIM),
             failure=np.array(json.dumps(self.failure)),
             meta=np.array(json.dumps(self.meta)),
-            **({} if self.measured_gamma is None else {"measured_gamma": self.measured_gamma}),
+            **{k: getattr(self, k) for k in _OPTIONAL_ARRAYS if getattr(self, k) is not None},
             **ev,
         )
         return path
@@ -136,7 +146,7 @@ class SimRecord:
                 events,
                 json.loads(str(z["failure"])),
                 json.loads(str(z["meta"])),
-                z["measured_gamma"] if "measured_gamma" in z.files else None,
+                *(z[k] if k in z.files else None for k in _OPTIONAL_ARRAYS),
             )
 
 

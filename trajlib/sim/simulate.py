@@ -1,10 +1,12 @@
 """Hybrid simulation of the hopper: a thin orchestrator over the phase table.
 
 Each control step: observe (with noise) → controller command (held over the step, with
-actuator noise) → one fixed-step RK4 step of the phase's dynamics → failure checks →
-guards. A guard whose signed value rises through 0 inside the step is located by Brent's
-method on the event function along the RK4 step of partial length; a contact change then
-ends the step at the event, applies the reset and restarts the grid from the event time.
+actuator noise) → what the plant applies of it (:func:`trajlib.sim.phases.actuate`:
+actuator saturation, unilateral contact) → one fixed-step RK4 step of the phase's
+dynamics → failure checks → guards. A guard whose signed value rises through 0 inside the
+step is located by Brent's method on the event function along the RK4 step of partial
+length; a contact change then ends the step at the event, applies the reset and restarts
+the grid from the event time.
 Marker guards (apex, normal force armed) only relabel the phase: the step is not split,
 and the new phase's guards are checked on the rest of the same step, from the marker's
 event state, so a contact change in the same step is still found.
@@ -29,7 +31,9 @@ from .noise import NoiseModel, NoiseSource
 from .phases import (
     FLIGHT_DIM,
     PHASE_CODES,
+    Actuation,
     ContactModel,
+    actuate,
     phase_table,
     stance_forces,
 )
@@ -113,6 +117,8 @@ class SimConfig:
         Hard stop, s (default: :data:`HORIZON_PER_HOP` per hop).
     limits : FailureLimits
     contact : ContactModel
+    actuation : Actuation
+        Actuator saturation and the unilateral contact of the plant.
     """
 
     dt: float = DEFAULT_DT
@@ -120,6 +126,7 @@ class SimConfig:
     t_max: float | None = None
     limits: FailureLimits = field(default_factory=FailureLimits)
     contact: ContactModel = field(default_factory=ContactModel)
+    actuation: Actuation = field(default_factory=Actuation)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dt", check_positive("dt", self.dt))
@@ -362,6 +369,8 @@ def simulate(
     t_phase = 0.0
     rows: list = []
     measured: list = []  # the controller's (noisy) reading of γ at each row
+    commanded: list = []  # the command (actuator noise included) before the plant's limits
+    flags: list = []  # which of the plant's limits acted on each row's input
     events: list = []
     failure = None
     liftoffs = 0
@@ -372,13 +381,16 @@ def simulate(
     )
     while t < config.horizon:
         obs = _observe(phase, x, t, params, src)
-        cmd = controller.command(obs)
+        asked = controller.command(obs)
         if not src.silent:
             e = src.process()
-            cmd = (cmd[0] + e[0], cmd[1] + e[1])
+            asked = (asked[0] + e[0], asked[1] + e[1])
+        cmd, flag = actuate(phase.contact, x, asked, params, config.actuation)
         phase = _enter(phase, table, x, cmd, t, params, events, len(rows), pad, t == t_phase)
         rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
         measured.append(obs.gamma)
+        commanded.append(asked)
+        flags.append(flag)
         x_new = rk4_step(phase.derivative, x, cmd, dt, params)
         # An input-driven contact change already past at the step's start happens now.
         hit = next(
@@ -417,6 +429,8 @@ def simulate(
             if s > 0:  # (at s = 0 the step's start row is the event's row)
                 rows.append((t, phase.code, *x_e, *pad, cmd[0], cmd[1]))
                 measured.append(math.nan)  # the located event state is never measured
+                commanded.append(asked)
+                flags.append(flag)
             ev["row"] = len(rows)
             x = list(guard.reset(x_e, params))
             phase = table[guard.target]
@@ -439,9 +453,12 @@ def simulate(
             failure = {"reason": reason, "t": t, "phase": phase.name}
             break
     obs = _observe(phase, x, t, params, src)
-    cmd = controller.command(obs)
+    asked = controller.command(obs)
+    cmd, flag = actuate(phase.contact, x, asked, params, config.actuation)
     rows.append((t, phase.code, *x, *pad, cmd[0], cmd[1]))
     measured.append(obs.gamma)
+    commanded.append(asked)
+    flags.append(flag)
     arr = np.array(rows, dtype=float)
     meta = {
         "params": params.to_dict(),
@@ -451,6 +468,7 @@ def simulate(
             "horizon": config.horizon,
             "limits": asdict(lim),
             "contact": asdict(config.contact),
+            "actuation": asdict(config.actuation),
         },
         "noise": noise.to_dict(),
         "seed": int(seed),
@@ -467,4 +485,6 @@ def simulate(
         failure,
         meta,
         np.array(measured, dtype=float),
+        np.array(commanded, dtype=float).reshape(-1, 2),
+        np.array(flags, dtype=np.int8),
     )
