@@ -32,21 +32,28 @@ from trajlib.sim.simulate import SimConfig, simulate  # noqa: E402
 CONTROLLERS = {"pd": PDController, "bvp": BVPController}
 
 
-def _run(task: tuple[str, float, int, int]) -> dict:
-    name, level, seed, hops = task
-    rec = simulate(
-        CONTROLLERS[name](),
-        config=SimConfig(hops=hops),
-        noise=NoiseModel().scaled(level),
-        seed=seed,
-    )
-    jerk = jerk_stats(rec)
+def noisy_run(make, level: float, seed: int, hops: int):
+    """``hops`` hops of the controller ``make()`` at a noise level, from the default apex."""
+    noise = NoiseModel().scaled(level)
+    return simulate(make(), config=SimConfig(hops=hops), noise=noise, seed=seed)
+
+
+def run_fields(name: str, level: float, seed: int, rec) -> dict:
+    """What identifies a run and how it ended, for a result row."""
     return {
         "controller": name,
         "level": level,
         "seed": seed,
         "hops": rec.hops,
         "failure": rec.failure and rec.failure["reason"],
+    }
+
+
+def _run(task: tuple[str, float, int, int]) -> dict:
+    name, level, seed, hops = task
+    rec = noisy_run(CONTROLLERS[name], level, seed, hops)
+    jerk = jerk_stats(rec)
+    return run_fields(name, level, seed, rec) | {
         "jerk_stance": jerk["stance"]["peak"],
         "jerk_flight": jerk["flight"]["peak"],
     }

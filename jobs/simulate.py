@@ -8,7 +8,9 @@ Examples
     hopper-sim --controller bvp --no-feedback --hops 20 --out results/open-loop
     hopper-sim --hops 10 --return-map --out results/map
 
-Writes ``metrics.json`` and, unless ``--no-figures``, ``fig3_pd_states.png``,
+Prints a comparison table of the runs (the jerk metrics of docs/simulator.md side by
+side, the phase-change jumps, the plant's saturated and unloaded steps) and writes
+``metrics.json`` and, unless ``--no-figures``, ``fig3_pd_states.png``,
 ``fig4_pd_torque.png``, ``fig5_pd_jerk.png``, ``fig6_bvp_states.png``,
 ``fig7_bvp_torque.png`` and ``fig8_bvp_jerk.png``. Exit status: 0 if every run completed
 its hops, 1 if one failed, 2 for bad arguments, 4 if the output cannot be written.
@@ -48,6 +50,25 @@ EXIT_USAGE = 2  # bad arguments (argparse uses 2 too)
 EXIT_IO = 4  # the output directory or a file in it cannot be written
 
 FIGURES = {"pd": (3, 4, 5), "bvp": (6, 7, 8)}
+# rows of the printed comparison: label, path into summarize()'s dict, format
+TABLE_ROWS = (
+    ("hops", ("totals", "hops"), "d"),
+    ("paper's jerk at touchdown, max (rad/s³)", ("paper_jerk", "touchdown", "max"), ".3g"),
+    ("paper's jerk at liftoff, max (rad/s³)", ("paper_jerk", "liftoff", "max"), ".3g"),
+    ("paper's jerk between events, peak", ("paper_jerk", "peak_between_events"), ".3g"),
+    ("|Δγ̇| at touchdown, max (rad/s)", ("jumps", "touchdown", "dgamma", "max_abs"), ".3g"),
+    ("|Δγ̈| at touchdown, max (rad/s²)", ("jumps", "touchdown", "ddgamma", "max_abs"), ".3g"),
+    ("|Δτ| at touchdown, max (N·m)", ("jumps", "touchdown", "tau", "max_abs"), ".3g"),
+    ("|Δτ| at liftoff, max (N·m)", ("jumps", "liftoff", "tau", "max_abs"), ".3g"),
+    ("in-phase jerk, peak (rad/s³)", ("jerk", "all", "peak"), ".4g"),
+    ("in-phase jerk, RMS (rad/s³)", ("jerk", "all", "rms"), ".4g"),
+    ("in-phase ∫j² dt per hop, median", ("jerk", "all", "per_hop", "integral_median"), ".4g"),
+    ("measured-γ jerk, stance peak (noise)", ("jerk_measured", "stance", "peak"), ".3g"),
+    ("steps with τ saturated", ("actuation", "tau_saturated"), "d"),
+    ("steps with F_act saturated", ("actuation", "F_act_saturated"), "d"),
+    ("stance steps unloaded (no pull)", ("actuation", "unloaded"), "d"),
+    ("max |ψ| (rad)", ("tracking", "max_abs_psi"), ".3g"),
+)
 FIGURE_HOP = 0.5  # figures show the hop at this fraction of the run
 FIGURE_DPI = 120
 
@@ -149,6 +170,25 @@ def plot_run(rec: SimRecord, name: str, out: Path) -> list[Path]:
     return files
 
 
+def comparison_table(runs: dict) -> str:
+    """The :data:`TABLE_ROWS` of each run's summary, one column per controller."""
+    names = list(runs)
+    width = max(len(r[0]) for r in TABLE_ROWS)
+    lines = [f"{'':<{width}}" + "".join(f"{n:>12}" for n in names)]
+    for label, path, fmt in TABLE_ROWS:
+        cells = []
+        for n in names:
+            v = runs[n]
+            for key in path:
+                v = v.get(key) if isinstance(v, dict) else None
+            if v is None:
+                cells.append(f"{'-':>12}")
+            else:  # a count is NaN for a record without the arrays
+                cells.append(f"{v:>12{'.3g' if isinstance(v, float) else fmt}}")
+        lines.append(f"{label:<{width}}" + "".join(cells))
+    return "\n".join(lines)
+
+
 def _seed(text: str) -> int:
     """argparse type of ``--seed``: a non-negative integer (numpy's generators need one)."""
     try:
@@ -233,6 +273,7 @@ def _run(args, params: HopperParams, gait: GaitTarget, config: SimConfig, noise)
                 runs["pd"]["jerk_measured"]["stance"]["peak"]
                 / runs["bvp"]["jerk_measured"]["stance"]["peak"]
             )
+    print(comparison_table(runs))
     path = args.out / "metrics.json"
     path.write_text(json.dumps(result, indent=1, default=float))
     print(f"wrote {path}", file=sys.stderr)

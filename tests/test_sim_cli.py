@@ -7,9 +7,12 @@ import pytest
 from jobs.simulate import EXIT_IO, EXIT_USAGE, main
 
 
-def test_cli_writes_metrics_and_figures(tmp_path):
+def test_cli_writes_metrics_and_figures(tmp_path, capsys):
     status = main(["--hops", "3", "--noise", "0", "--out", str(tmp_path)])
     assert status == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split() == ["pd", "bvp"]
+    assert any(line.startswith("paper's jerk at touchdown, max") for line in table)
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert set(m["runs"]) == {"pd", "bvp"} and m["jerk_ratio_flight_peak"] > 1
     for run in m["runs"].values():
