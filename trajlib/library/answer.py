@@ -161,6 +161,7 @@ def serve_nodes(
     cell_margins: dict[str, np.ndarray],
     error: np.ndarray,
     source: str = "library",
+    uniform_samples: bool = False,
 ) -> StanceAnswer:
     """Channels and feasibility of m stance plans given at the nodes.
 
@@ -185,6 +186,8 @@ def serve_nodes(
         Normalised sample times (:func:`sample_times`); None serves the nodes.
     cell, cell_feasible, cell_margins, error, source
         Passed through to the answer (``cell_feasible`` is and-ed into ``feasible``).
+    uniform_samples : bool
+        ``s`` is a uniform grid from 0 to 1 (its ends are the stance's ends).
     """
     m, N = T.size, nodes.size
     p = params
@@ -203,6 +206,7 @@ def serve_nodes(
     pos = psi_lin[:, 0] + extra_pos + drift * nodes
     rate = psi_lin[:, 1] + extra_rate + drift
     psi_nodes = np.stack([pos, rate, f], axis=1)  # (m, 3, N)
+    uniform = s is None or uniform_samples
     if s is None:
         s = np.broadcast_to(nodes, (m, N))
         ch["psi"], ch["dpsi"] = psi0[:, None] + pos, rate / T[:, None]
@@ -213,9 +217,13 @@ def serve_nodes(
         psi, dpsi = psi0[:, None] + v[:, 2, 0], v[:, 2, 1] / T[:, None]
         ch = derived_channels("stance", d, psi, dpsi, p, wanted)
     # Feasibility of what is served, on the interior samples.
-    interior = (s > TIME_TOLERANCE) & (s < 1 - TIME_TOLERANCE)
-    margins = margins_from_extremes(extremes("stance", ch, p, interior), p)
-    passed = np.all([~(v < 0) for v in margins.values()], axis=0)  # NaN: unchecked
+    if uniform:  # the ends are the first and last samples
+        inner = {c: ch[c][:, 1:-1] for c in MARGIN_CHANNELS}
+        margins = margins_from_extremes(extremes("stance", inner, p), p)
+    else:
+        interior = (s > TIME_TOLERANCE) & (s < 1 - TIME_TOLERANCE)
+        margins = margins_from_extremes(extremes("stance", ch, p, interior), p)
+    passed = ~np.any(np.stack(list(margins.values())) < 0, axis=0)  # NaN: unchecked
     return StanceAnswer(
         duration=T,
         t=s * T[:, None],

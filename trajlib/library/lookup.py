@@ -73,6 +73,7 @@ __all__ = [
 ]
 
 GRID_EDGE_TOLERANCE = 1e-12  # relative slack on the grid box, for round-off at the edges
+GROUP_MIN_POINTS = 32  # from this many points on, interpolate cell by cell (see _interpolate_rows)
 NODE_SNAP = 1e-9  # fraction of a cell within which a point is taken to be on the node
 _FLAT = 2 * 4  # [l, γ] × d^k/ds^k, k = 0..3
 
@@ -391,6 +392,26 @@ class StanceLookup:
 
     # --- interpolation --------------------------------------------------------------------
 
+    def _interpolate_rows(self, cell: np.ndarray, frac: np.ndarray) -> np.ndarray:
+        """Σ_corners w·row for m points, shape (m, P): one product per occupied cell.
+
+        Gathering every point's 2^d rows would copy m·2^d·P floats; grouping the points
+        by cell gathers each occupied cell's rows once.
+        """
+        w, rows = self._weights(cell, frac)
+        m = w.shape[0]
+        if m <= GROUP_MIN_POINTS:
+            return np.matmul(w[:, None, :], self._rows[rows])[:, 0]
+        key = rows[:, 0]  # the lower corner's entry identifies the cell
+        order = np.argsort(key, kind="stable")
+        starts = np.flatnonzero(np.diff(key[order], prepend=-1))
+        ends = np.append(starts[1:], m)
+        out = np.empty((m, self._rows.shape[1]))
+        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+            members = order[a:b]
+            out[members] = w[members] @ self._rows[rows[members[0]]]
+        return out
+
     def interpolate(self, points) -> InterpolatedSamples:
         """Multilinearly interpolated samples at m points (step 2 only, no correction).
 
@@ -444,6 +465,8 @@ class StanceLookup:
         return value
 
     def _per_point(self, name: str, value, m: int) -> np.ndarray:
+        if type(value) is float and math.isfinite(value):  # the common case, cheaply
+            return np.full(m, value)
         arr = real_array(name, value)
         try:
             return np.broadcast_to(arr, (m,)).astype(float)
@@ -502,8 +525,7 @@ class StanceLookup:
         self._check_cells(x, cell, require)
         # Step 2: one gather and one product for T, the flat samples and the corners' own
         # boundary vectors.
-        w, rows = self._weights(cell, frac)
-        R = np.matmul(w[:, None, :], self._rows[rows])[:, 0]
+        R = self._interpolate_rows(cell, frac)
         N = self.s.size
         c = self._cols
         T = R[:, 0]
@@ -530,6 +552,7 @@ class StanceLookup:
             psi0=psi0,
             dpsi0=dpsi0,
             s=sample_times(self.s, T, samples, times),
+            uniform_samples=times is None,
             cell=cell,
             cell_feasible=self.cell_feasible[idx],
             cell_margins={k: self.cell_margins[k][idx] for k in MARGIN_NAMES},
@@ -628,6 +651,7 @@ class StanceLookup:
             psi0=psi0,
             dpsi0=rate0,
             s=sample_times(self.s, T, samples, times),
+            uniform_samples=times is None,
             cell=None,
             cell_feasible=np.ones(1, dtype=bool),
             cell_margins={k: np.full(1, np.nan) for k in MARGIN_NAMES},

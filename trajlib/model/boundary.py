@@ -101,23 +101,14 @@ def flat_state_at_contact(gamma, dx, dy, params: HopperParams):
         [l0, γ, l̇, γ̇, l̈, γ̈] with l̇ = −ẋ sin γ + ẏ cos γ, l γ̇ = −(ẋ cos γ + ẏ sin γ), and
         the accelerations of the unforced stance dynamics.
     """
-    gamma, dx, dy = _same_shape(gamma, dx, dy)
-    l = np.full_like(gamma, params.l0)
+    gamma = np.asarray(gamma, dtype=float)
+    l = np.full(np.broadcast_shapes(gamma.shape, np.shape(dx), np.shape(dy)), params.l0)
     x, y = -l * np.sin(gamma), l * np.cos(gamma)
     _, _, dl, dgam = cartesian_to_polar(x, y, dx, dy)
     ddl, ddgam = stance_accelerations(l, gamma, dl, dgam, 0.0, 0.0, params)
-    out = np.empty((6,) + gamma.shape)
+    out = np.empty((6,) + l.shape)
     out[0], out[1], out[2], out[3], out[4], out[5] = l, gamma, dl, dgam, ddl, ddgam
     return out
-
-
-def _same_shape(*arrays) -> list[np.ndarray]:
-    """Float arrays broadcast to one shape (without np.broadcast_arrays' cost when equal)."""
-    arrs = [np.asarray(a, dtype=float) for a in arrays]
-    shape = arrs[0].shape
-    if all(a.shape == shape for a in arrs):
-        return arrs
-    return list(np.broadcast_arrays(*arrs))
 
 
 def stance_boundary(
@@ -180,20 +171,26 @@ def stance_boundary_arrays(
     """
     if convention not in CONVENTIONS:
         raise ConventionError("convention", convention, f"must be one of {CONVENTIONS}")
-    gamma, dx, dy, gait_dx, gait_apex, shift = _same_shape(
-        gamma, dx, dy, gait_dx, gait_apex, liftoff_shift
-    )
-    start = flat_state_at_contact(gamma, dx, dy, params)
+    gamma, shift = np.asarray(gamma, dtype=float), np.asarray(liftoff_shift, dtype=float)
     gamma_lo = shift - gamma
     if convention == "paper":
+        start = flat_state_at_contact(gamma, dx, dy, params)
         dl = start[2]
         start, end = np.zeros_like(start), np.zeros_like(start)
         start[0], start[1], start[2] = params.l0, gamma, dl
         end[0], end[1], end[2] = params.l0, gamma_lo, -dl
         return start, end
     dy_lo = apex_vertical_speed(gait_apex, params.l0 * np.cos(gamma_lo), params)
-    end = flat_state_at_contact(gamma_lo, gait_dx, dy_lo, params)
-    return start, end
+    # Both contacts in one call: the same map at touchdown and at liftoff.
+    shape = np.broadcast_shapes(
+        gamma.shape, np.shape(dx), np.shape(dy), np.shape(gait_dx), dy_lo.shape
+    )
+
+    def pair(a, b):
+        return np.stack([np.broadcast_to(a, shape), np.broadcast_to(b, shape)])
+
+    both = flat_state_at_contact(pair(gamma, gamma_lo), pair(dx, gait_dx), pair(dy, dy_lo), params)
+    return both[:, 0], both[:, 1]
 
 
 def nominal_touchdown(params: HopperParams, gait: GaitTarget | None = None) -> TouchdownState:

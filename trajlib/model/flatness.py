@@ -89,11 +89,13 @@ def actuator_force(Y, params: HopperParams, u1=None):
     return params.m * u1 - params.k * (params.l0 - l) + params.c * dl
 
 
-def ground_reaction(Y, params: HopperParams):
+def ground_reaction(Y, params: HopperParams, u=None):
     """Ground reaction force on the foot, N.
 
     With e_l = (−sin γ, cos γ) pointing from the foot to the CoM and e_γ = ∂e_l/∂γ, the
     massless leg passes F e_l + (τ/l) e_γ to the ground.
+
+    ``u = (u1, u2)``, the inputs per unit mass, may be passed when already known.
 
     Returns
     -------
@@ -102,7 +104,7 @@ def ground_reaction(Y, params: HopperParams):
     tangential : ndarray
         Horizontal component, N (positive in +x).
     """
-    u1, u2 = stance_inputs(Y, params)
+    u1, u2 = stance_inputs(Y, params) if u is None else u
     l, gam = Y[0], Y[1]
     s, c = np.sin(gam), np.cos(gam)
     F = params.m * u1

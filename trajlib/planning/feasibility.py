@@ -13,6 +13,7 @@ the uniform grid alone slipped in simulation at |T|/N = 0.78 → 0.8 with N = 0.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import partial
 
 import numpy as np
 
@@ -128,19 +129,23 @@ def extremes(
         The fields of :class:`FeasibilityReport` up to ``max_leg_length``.
     """
     p = params
-    N, Tt, l = ch["grf_n"], ch["grf_t"], ch["l"]
+    N, Tt, l, F, tau = (ch[c] for c in ("grf_n", "grf_t", "l", "F", "tau"))
     lead = np.shape(N)[:-1]
+    if np.shape(N)[-1] == 0:  # nothing to check
+        return {k: np.full(lead, np.nan) for k in _EXTREME_NAMES}
     if mask is None:
-        mask = np.ones(np.shape(N), dtype=bool)
+        lowest, highest = partial(np.min, axis=-1), partial(np.max, axis=-1)
+        loaded = N > FRICTION_DEADBAND * p.m * p.g
+    else:
 
-    def lowest(x):
-        return np.min(np.where(mask, x, np.inf), axis=-1)
+        def lowest(x):
+            return np.min(np.where(mask, x, np.inf), axis=-1)
 
-    def highest(x):
-        return np.max(np.where(mask, x, -np.inf), axis=-1)
+        def highest(x):
+            return np.max(np.where(mask, x, -np.inf), axis=-1)
 
-    if phase == "stance":
         loaded = mask & (N > FRICTION_DEADBAND * p.m * p.g)
+    if phase == "stance":
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.max(np.where(loaded, np.abs(Tt) / N, 0.0), axis=-1)
         n_min = lowest(N)
@@ -149,11 +154,13 @@ def extremes(
     out = {
         "min_normal_force": n_min,
         "max_friction_ratio": ratio,
-        "peak_leg_force": highest(np.abs(ch["F"])),
-        "peak_hip_torque": highest(np.abs(ch["tau"])),
+        "peak_leg_force": highest(np.abs(F)),
+        "peak_hip_torque": highest(np.abs(tau)),
         "min_leg_length": lowest(l),
         "max_leg_length": highest(l),
     }
+    if mask is None:
+        return out
     empty = ~np.any(mask, axis=-1)
     return {k: np.where(empty, np.nan, v) for k, v in out.items()}
 

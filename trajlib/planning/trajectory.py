@@ -270,7 +270,7 @@ def derived_channels(
     if phase == "stance":
         out["F_act"] = actuator_force(Y, p, u1)
         if "grf_n" in names or "grf_t" in names:
-            out["grf_n"], out["grf_t"] = ground_reaction(Y, p)
+            out["grf_n"], out["grf_t"] = ground_reaction(Y, p, (u1, u2))
     else:
         zero = np.zeros_like(u1)
         out["F_act"], out["grf_n"], out["grf_t"] = zero, zero, zero

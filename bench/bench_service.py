@@ -1,0 +1,290 @@
+"""Benchmark of the trajectory service: in-process lookup, sequential HTTP, wrk throughput.
+
+Every number is a median over repeats, with the ratio against the alternative measured
+in the same run (this machine is noisy). The payload throughout is the full answer: 101
+samples of every channel (19 channels), boundary correction and derived channels
+included, at uniformly random points of the library's grid.
+
+Usage::
+
+    python bench/bench_service.py [--library out/library/default.h5] [--quick]
+
+Sections (each prints a table):
+
+1. in-process: one point (``StanceLookup.answer``), a batch of 1000 points, and an online
+   solve (``StanceLookup.solve``) of the same points;
+2. sequential HTTP through ``client.http.ServiceLookup`` against a live ``hopper-serve``:
+   p50 and p99 of a full answer, and of /livez;
+3. wrk (Debian package ``wrk``; skipped if absent) at 1, 8, 32 and 64 connections, 1 and 2
+   uvicorn workers, full answer against /livez. wrk shares the 2 cores with the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import trajlib as tl  # noqa: E402
+from client.http import ServiceLookup  # noqa: E402
+
+SINGLE_REPEATS = 2000
+BATCH_POINTS = 1000
+BATCH_REPEATS = 20
+SOLVE_POINTS = 30
+HTTP_REQUESTS = 1000
+WRK_SECONDS = 8
+WRK_CONNECTIONS = (1, 8, 32, 64)
+WRK_THREADS = 2
+READY_TIMEOUT = 60.0  # s
+
+LUA = """
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+local bodies = {}
+%s
+local i = 0
+request = function()
+  i = i %% #bodies + 1
+  return wrk.format(nil, nil, nil, bodies[i])
+end
+"""
+
+
+def _median_us(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6)
+
+
+def _points(lib: tl.StanceLibrary, n: int, seed: int = 0) -> np.ndarray:
+    lo = np.array([a.values[0] for a in lib.axes])
+    hi = np.array([a.values[-1] for a in lib.axes])
+    return lo + (hi - lo) * np.random.default_rng(seed).random((n, lo.size))
+
+
+def in_process(lib: tl.StanceLibrary, quick: bool) -> dict:
+    look = tl.StanceLookup(lib)
+    pts = _points(lib, 200)
+    k = iter(range(10**9))
+    single = _median_us(
+        lambda: look.answer(pts[next(k) % 200][None]), SINGLE_REPEATS // (4 if quick else 1)
+    )
+    batch_pts = _points(lib, BATCH_POINTS, seed=1)
+    batch = _median_us(lambda: look.answer(batch_pts), BATCH_REPEATS // (4 if quick else 1))
+    solve_pts = pts[: SOLVE_POINTS // (3 if quick else 1)]
+    j = iter(range(10**9))
+    solve = _median_us(lambda: look.solve(solve_pts[next(j) % len(solve_pts)]), len(solve_pts))
+    return {
+        "single_us": single,
+        "batch_us_per_point": batch / BATCH_POINTS,
+        "online_solve_us": solve,
+        "solve_over_single": solve / single,
+        "solve_over_batch_point": solve / (batch / BATCH_POINTS),
+    }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """A real ``hopper-serve`` subprocess on a free loopback port."""
+
+    def __init__(self, library: Path, workers: int):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                str(library),
+                "--port",
+                str(self.port),
+                "--workers",
+                str(workers),
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+
+    def __enter__(self) -> Server:
+        deadline = time.monotonic() + READY_TIMEOUT
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.__exit__()
+        raise RuntimeError(f"hopper-serve not ready within {READY_TIMEOUT} s")
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def sequential_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
+    n = HTTP_REQUESTS // (4 if quick else 1)
+    pts = _points(lib, n, seed=2)
+    names = lib.axis_names
+    with Server(library, 1) as srv, httpx.Client(base_url=srv.url, timeout=5) as http:
+        bodies = [json.dumps({"point": dict(zip(names, p.tolist(), strict=True))}) for p in pts]
+        full, live = [], []
+        for body in bodies:
+            t0 = time.perf_counter()
+            r = http.post("/v1/stance", content=body, headers={"content-type": "application/json"})
+            full.append(time.perf_counter() - t0)
+            assert r.status_code == 200, r.text
+            t0 = time.perf_counter()
+            http.get("/livez")
+            live.append(time.perf_counter() - t0)
+        size = len(r.content)
+        with ServiceLookup(srv.url, timeout=5) as client:
+            client.query(pts[0])
+            typed = [0.0] * (n // 4)
+            for i in range(len(typed)):
+                t0 = time.perf_counter()
+                client.query(pts[i])
+                typed[i] = time.perf_counter() - t0
+    ms = lambda a, q: float(np.percentile(a, q) * 1e3)  # noqa: E731
+    return {
+        "answer_bytes": size,
+        "full_p50_ms": ms(full, 50),
+        "full_p99_ms": ms(full, 99),
+        "livez_p50_ms": ms(live, 50),
+        "livez_p99_ms": ms(live, 99),
+        "client_query_p50_ms": ms(typed, 50),
+        "client_query_p99_ms": ms(typed, 99),
+    }
+
+
+def _wrk(url: str, connections: int, script: Path | None) -> tuple[float, str]:
+    cmd = [
+        "wrk",
+        "-t",
+        str(min(WRK_THREADS, connections)),
+        "-c",
+        str(connections),
+        "-d",
+        f"{WRK_SECONDS}s",
+        "--latency",
+    ]
+    if script is not None:
+        cmd += ["-s", str(script)]
+    out = subprocess.run([*cmd, url], capture_output=True, text=True, check=True).stdout
+    rate = float(re.search(r"Requests/sec:\s+([0-9.]+)", out).group(1))
+    p99 = re.search(r"99%\s+([0-9.]+\w+)", out)
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    if errors:
+        raise RuntimeError(f"wrk saw {errors.group(1)} non-2xx answers at {url}")
+    return rate, p99.group(1) if p99 else "?"
+
+
+def throughput(lib: tl.StanceLibrary, library: Path, quick: bool) -> list[dict]:
+    if shutil.which("wrk") is None:
+        print("wrk not found (apt-get install wrk): throughput section skipped")
+        return []
+    names = lib.axis_names
+    pts = _points(lib, 64, seed=3)
+    lines = "\n".join(
+        "bodies[#bodies + 1] = '"
+        + json.dumps({"point": dict(zip(names, p.tolist(), strict=True))})
+        + "'"
+        for p in pts
+    )
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        script = Path(tmp) / "stance.lua"
+        script.write_text(LUA % lines)
+        for workers in (1, 2):
+            with Server(library, workers) as srv:
+                for c in WRK_CONNECTIONS[:2] if quick else WRK_CONNECTIONS:
+                    full, full_p99 = _wrk(f"{srv.url}/v1/stance", c, script)
+                    live, live_p99 = _wrk(f"{srv.url}/livez", c, None)
+                    rows.append(
+                        {
+                            "workers": workers,
+                            "connections": c,
+                            "full_rps": full,
+                            "full_p99": full_p99,
+                            "livez_rps": live,
+                            "livez_p99": live_p99,
+                            "full_over_livez": full / live,
+                        }
+                    )
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--library", type=Path, default=REPO / "out" / "library" / "default.h5")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats (a smoke run)")
+    ap.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    args = ap.parse_args()
+    if not args.library.exists():
+        print(f"no library at {args.library}: run `make demo` or `hopper-library build default`")
+        return 3
+    lib = tl.read_library(args.library)
+    res = {"in_process": in_process(lib, args.quick)}
+    ip = res["in_process"]
+    print("\n## in-process (median)")
+    print(f"single query, full answer      {ip['single_us']:9.1f} µs")
+    print(f"batch of {BATCH_POINTS}, per point       {ip['batch_us_per_point']:9.1f} µs")
+    print(f"online solve, same points      {ip['online_solve_us']:9.1f} µs")
+    print(f"solve / single                 {ip['solve_over_single']:9.1f} x")
+    print(f"solve / batch point            {ip['solve_over_batch_point']:9.1f} x")
+    res["http"] = sequential_http(lib, args.library, args.quick)
+    h = res["http"]
+    print(f"\n## sequential HTTP, 1 worker ({h['answer_bytes']} bytes per full answer)")
+    print(f"full answer (httpx)   p50 {h['full_p50_ms']:.3f} ms   p99 {h['full_p99_ms']:.3f} ms")
+    print(
+        f"typed client query    p50 {h['client_query_p50_ms']:.3f} ms   p99 {h['client_query_p99_ms']:.3f} ms"
+    )
+    print(f"/livez                p50 {h['livez_p50_ms']:.3f} ms   p99 {h['livez_p99_ms']:.3f} ms")
+    res["wrk"] = throughput(lib, args.library, args.quick)
+    if res["wrk"]:
+        print(f"\n## wrk, {WRK_SECONDS} s per run (full answer vs /livez, same server)")
+        print(
+            "| workers | connections | full req/s | full p99 | /livez req/s | /livez p99 | ratio |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for r in res["wrk"]:
+            print(
+                f"| {r['workers']} | {r['connections']} | {r['full_rps']:.0f} | {r['full_p99']} | "
+                f"{r['livez_rps']:.0f} | {r['livez_p99']} | {r['full_over_livez']:.2f} |"
+            )
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
