@@ -264,11 +264,12 @@ def main() -> int:
     res["http"] = sequential_http(lib, args.library, args.quick)
     h = res["http"]
     print(f"\n## sequential HTTP, 1 worker ({h['answer_bytes']} bytes per full answer)")
-    print(f"full answer (httpx)   p50 {h['full_p50_ms']:.3f} ms   p99 {h['full_p99_ms']:.3f} ms")
-    print(
-        f"typed client query    p50 {h['client_query_p50_ms']:.3f} ms   p99 {h['client_query_p99_ms']:.3f} ms"
-    )
-    print(f"/livez                p50 {h['livez_p50_ms']:.3f} ms   p99 {h['livez_p99_ms']:.3f} ms")
+    for label, key in (
+        ("full answer (httpx)", "full"),
+        ("typed client query", "client_query"),
+        ("/livez", "livez"),
+    ):
+        print(f"{label:22s}p50 {h[key + '_p50_ms']:.3f} ms   p99 {h[key + '_p99_ms']:.3f} ms")
     res["wrk"] = throughput(lib, args.library, args.quick)
     if res["wrk"]:
         print(f"\n## wrk, {WRK_SECONDS} s per run (full answer vs /livez, same server)")
