@@ -197,3 +197,16 @@ def test_trajectory_rejects_bad_times(look):
     for bad in (float("nan"), "0.1", None, [0.1, float("inf")]):
         with pytest.raises(tl.TrajlibError):
             traj.evaluate(bad)
+
+
+def test_trajectory_rejects_bad_counts_and_angles(look):
+    traj = look.query([0.09, 0.4, -2.45]).trajectory
+    for bad in ("5", 2.5, True, 1, float("nan")):
+        with pytest.raises(tl.ParameterError, match="`n`"):
+            traj.sample(bad)
+        with pytest.raises(tl.ParameterError, match="`n`"):
+            traj.resampled(bad)
+    assert traj.sample(np.int64(5))[0].size == 5
+    for bad in (float("nan"), float("inf"), "0.1", None):
+        with pytest.raises(tl.ParameterError, match="psi0"):
+            tl.Trajectory(traj.backend, traj.duration, traj.params, "stance", bad)

@@ -18,13 +18,14 @@ Everything else (inputs, forces, ground reaction) is derived from the flat outpu
 
 from __future__ import annotations
 
+import numbers
 from typing import Protocol
 
 import numpy as np
 
 from ..model.errors import ExtrapolationError, ParameterError
 from ..model.flatness import actuator_force, ground_reaction, phase_input_rate, phase_inputs
-from ..model.params import HopperParams, check_positive, real_array
+from ..model.params import HopperParams, check_positive, real, real_array
 from .quintic import quintic_coefficients, quintic_eval
 
 __all__ = [
@@ -232,6 +233,13 @@ class SplineBackend:
         return self._psi(s, 1)[:, 0]
 
 
+def _count(name: str, n) -> int:
+    """A sample count: an integer (not a bool) of at least 2."""
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 2:
+        raise ParameterError(name, n, "must be an integer >= 2")
+    return int(n)
+
+
 def derived_channels(
     phase: str, d: np.ndarray, psi: np.ndarray, dpsi: np.ndarray, params: HopperParams, names
 ) -> dict[str, np.ndarray]:
@@ -303,7 +311,7 @@ class Trajectory:
         self.duration = check_positive("duration", duration)
         self.params = params
         self.phase = phase
-        self.psi0 = float(psi0)
+        self.psi0 = real("psi0", psi0)
 
     def _s(self, t, extrapolate: bool) -> np.ndarray:
         try:
@@ -355,9 +363,7 @@ class Trajectory:
 
     def uniform_times(self, n: int = DEFAULT_SAMPLES) -> np.ndarray:
         """``n`` equally spaced times from 0 to T inclusive, s."""
-        if int(n) < 2:
-            raise ParameterError("n", n, "must be >= 2")
-        return np.linspace(0.0, self.duration, int(n))
+        return np.linspace(0.0, self.duration, _count("n", n))
 
     def sample(self, n: int = DEFAULT_SAMPLES, channels=None):
         """Channels on a uniform grid: ``(t, {name: values})``."""
@@ -366,7 +372,7 @@ class Trajectory:
 
     def resampled(self, n: int = DEFAULT_SAMPLES) -> Trajectory:
         """This trajectory as a :class:`SampledBackend` on ``n`` uniform nodes."""
-        s = np.linspace(0.0, 1.0, int(n))
+        s = np.linspace(0.0, 1.0, _count("n", n))
         flat = self.backend.flat(s)
         att = self.backend.attitude(s)
         psi = np.stack([att[0], att[1], _psi_ss(flat, self.duration, self.phase, self.params)])
