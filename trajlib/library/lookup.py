@@ -24,29 +24,24 @@ A query is answered in four steps, all NumPy over the m query points at once:
 The held-out error estimate of a library built with this lookup measures the corrected
 answer (the build job compares :meth:`StanceLookup.trajectories` with direct solves).
 
-Exceptions::
+Exceptions: :class:`~trajlib.ParameterError` for a malformed point, time, channel or
+option, and the :class:`LookupFailed` tree of :mod:`.results` for what the library
+cannot answer.
 
-    TrajlibError
-    ├── ParameterError (ValueError)   a malformed point, time, channel or option
-    └── LookupFailed (ValueError)
-        ├── OutsideGridError       a query point lies outside the grid's box
-        ├── UnconvergedCellError   the cell holding the point has a failed corner
-        ├── OnlineSolveError       :meth:`StanceLookup.solve` did not converge
-        └── InfeasibleCellError    (``require_feasible``) the cell has an infeasible
-                                   corner, or the served samples miss a margin
+(About 560 lines: one class, whose precomputation and per-query steps share its arrays;
+the answer assembly, online solves and result types already live in :mod:`.answer`,
+:mod:`.online` and :mod:`.results`.)
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..model.errors import ParameterError, TrajlibError
-from ..model.params import StanceCost, real, real_array
-from ..planning.bvp import solve_stance
+from ..model.errors import ParameterError
+from ..model.params import real, real_array
 from ..planning.trajectory import (
     CHANNEL_UNITS,
     CHANNELS,
@@ -55,7 +50,17 @@ from ..planning.trajectory import (
 )
 from .answer import StanceAnswer, sample_times, serve_nodes
 from .container import StanceLibrary
-from .inputs import boundary_arrays_from_inputs, problem_from_inputs, solver_options
+from .inputs import boundary_arrays_from_inputs
+from .online import solve_point
+from .results import (
+    InfeasibleCellError,
+    InterpolatedSamples,
+    LookupFailed,
+    LookupResult,
+    OnlineSolveError,
+    OutsideGridError,
+    UnconvergedCellError,
+)
 from .sampling import correction_basis
 from .schema import ERROR_CHANNELS, MARGIN_NAMES
 
@@ -76,112 +81,6 @@ GRID_EDGE_TOLERANCE = 1e-12  # relative slack on the grid box, for round-off at 
 GROUP_MIN_POINTS = 32  # from this many points on, interpolate cell by cell (see _interpolate_rows)
 NODE_SNAP = 1e-9  # fraction of a cell within which a point is taken to be on the node
 _FLAT = 2 * 4  # [l, γ] × d^k/ds^k, k = 0..3
-
-
-class LookupFailed(TrajlibError, ValueError):
-    """A library lookup cannot be answered."""
-
-
-class OutsideGridError(LookupFailed):
-    """A query point lies outside the library's grid (no extrapolation).
-
-    Attributes
-    ----------
-    axis : str
-    value : float
-    bounds : tuple of float
-    index : int
-        Position of the point in the query.
-    """
-
-    def __init__(self, message: str, axis: str, value: float, bounds, index: int):
-        super().__init__(message)
-        self.axis, self.value, self.bounds, self.index = axis, value, tuple(bounds), index
-
-
-class UnconvergedCellError(LookupFailed):
-    """The grid cell holding a query point has a corner whose solve did not converge."""
-
-    def __init__(self, message: str, cell: tuple[int, ...], index: int):
-        super().__init__(message)
-        self.cell, self.index = cell, index
-
-
-class OnlineSolveError(LookupFailed):
-    """An online solve (:meth:`StanceLookup.solve`) did not converge.
-
-    Attributes
-    ----------
-    status : SolveStatus
-    detail : str
-        The solver's message.
-    """
-
-    def __init__(self, message: str, status, detail: str):
-        super().__init__(message)
-        self.status, self.detail = status, detail
-
-
-class InfeasibleCellError(LookupFailed):
-    """``require_feasible``: the cell has an infeasible corner, or the answer misses a margin."""
-
-    def __init__(self, message: str, cell: tuple[int, ...], index: int, margins: dict):
-        super().__init__(message)
-        self.cell, self.index, self.margins = cell, index, margins
-
-
-@dataclass(frozen=True)
-class InterpolatedSamples:
-    """Multilinearly interpolated library samples for m query points (no correction).
-
-    Attributes
-    ----------
-    duration : ndarray, shape (m,)
-        Interpolated stance time T, s.
-    flat : ndarray, shape (m, 2, 4, N)
-        Interpolated d^k/ds^k of [l, γ], k = 0..3.
-    psi : ndarray, shape (m, 3, N)
-        Interpolated ψ − ψ0 − ψ̇0·T·s, dψ/ds − ψ̇0·T, d²ψ/ds² (rad).
-    cell : ndarray, shape (m, d), int
-        Lower-corner index of each point's cell.
-    """
-
-    duration: np.ndarray
-    flat: np.ndarray
-    psi: np.ndarray
-    cell: np.ndarray
-
-
-@dataclass(frozen=True)
-class LookupResult:
-    """One answered query.
-
-    Attributes
-    ----------
-    trajectory : Trajectory
-        Boundary-exact stance trajectory on a :class:`SampledBackend`.
-    cell : tuple of int
-        Lower-corner index of the cell.
-    error_estimate : dict of str to float or None
-        The library's held-out error estimate for the cell, per channel of
-        :data:`trajlib.library.ERROR_CHANNELS` (units in ``ERROR_UNITS``); ``None`` where
-        the library has no estimate for this cell.
-    feasible : bool
-        Every corner of the cell is feasible (``records/feasible``) and the trajectory's
-        node samples meet every margin.
-    margins : dict of str to float
-        Per margin of :data:`trajlib.library.MARGIN_NAMES`, the smallest value over the
-        cell's corners (units in ``records/margin_<name>``; >= 0 passes).
-    sample_margins : dict of str to float
-        The same margins of the trajectory itself, on its interior nodes.
-    """
-
-    trajectory: Trajectory
-    cell: tuple[int, ...]
-    error_estimate: dict[str, float | None]
-    feasible: bool = True
-    margins: dict[str, float] = field(default_factory=dict)
-    sample_margins: dict[str, float] = field(default_factory=dict)
 
 
 class StanceLookup:
@@ -570,94 +469,9 @@ class StanceLookup:
             )
         return out
 
-    def solve(
-        self,
-        point,
-        *,
-        time_limit: float | None = None,
-        samples: int | None = None,
-        times=None,
-        channels=None,
-        psi0=0.0,
-        dpsi0=None,
-        liftoff_shift=0.0,
-    ) -> StanceAnswer:
-        """Solve the library's problem at one point online, answered like :meth:`answer`.
-
-        For points the library cannot answer (outside the grid, a failed cell). The point
-        need not lie in the grid, but it must be a valid problem. The answer has
-        ``source="solver"``, no cell and no error estimate (the solver's own tolerance
-        holds).
-
-        Parameters
-        ----------
-        point : mapping or array_like, shape (d,)
-        time_limit : float, optional
-            Wall-clock cap on the solve, s; default the library's solver setting.
-        samples, times, channels, psi0, dpsi0, liftoff_shift : see :meth:`answer`
-
-        Raises
-        ------
-        ParameterError
-            Invalid inputs (the message names the field).
-        OnlineSolveError
-            The solve did not converge (including running out of time).
-        """
-        names = self._channel_names(channels)
-        x = self.as_points(point)
-        if x.shape[0] != 1:
-            raise ParameterError("point", x.shape, "is expected to be one point")
-        psi0 = self._per_point("psi0", psi0, 1)
-        shift = float(self._per_point("liftoff_shift", liftoff_shift, 1)[0])
-        rate0 = self._dpsi0(x, dpsi0)
-        if time_limit is not None:
-            time_limit = real("time_limit", time_limit)
-        inputs = {**self._inputs(x), "dpsi0": rate0}
-        spec = self.library.grid_spec
-        problem = problem_from_inputs(
-            {k: float(np.asarray(v).ravel()[0]) for k, v in inputs.items()},
-            self.params,
-            StanceCost(**spec["cost"]),
-            self._convention,
-            self._attitude,
-            shift,
-        )
-        sol = solve_stance(problem, solver_options(spec["solver"], time_limit))
-        if not sol.success:
-            raise OnlineSolveError(
-                f"the online solve at {dict(zip(self.names, x[0].tolist(), strict=True))} "
-                f"did not converge ({sol.status.name}: {sol.message}).",
-                sol.status,
-                sol.message,
-            )
-        T = np.array([sol.duration])
-        backend = sol.trajectory.backend
-        flat = backend.flat(self.s)[None]  # (1, 2, 4, N)
-        att = backend.attitude(self.s)
-        d_t = np.moveaxis(flat / T[:, None, None, None] ** np.arange(4)[:, None], 0, 2)
-        acc = derived_channels("stance", d_t, 0.0, 0.0, self.params, ("ddpsi", "dddpsi"))
-        drift = rate0[0] * T[0]
-        psi_own = np.stack([att[0] - drift * self.s, att[1] - drift, acc["ddpsi"][0] * T[0] ** 2])[
-            None
-        ]
-        return serve_nodes(
-            self.s,
-            T,
-            flat,
-            psi_own,
-            acc["dddpsi"] * T[0] ** 3,
-            self.params,
-            names,
-            psi0=psi0,
-            dpsi0=rate0,
-            s=sample_times(self.s, T, samples, times),
-            uniform_samples=times is None,
-            cell=None,
-            cell_feasible=np.ones(1, dtype=bool),
-            cell_margins={k: np.full(1, np.nan) for k in MARGIN_NAMES},
-            error=np.full((1, len(ERROR_CHANNELS)), np.nan),
-            source="solver",
-        )
+    def solve(self, point, *, time_limit: float | None = None, **options) -> StanceAnswer:
+        """Solve the library's problem at one point online; see :func:`.online.solve_point`."""
+        return solve_point(self, point, time_limit=time_limit, **options)
 
     def _channel_names(self, channels) -> tuple[str, ...]:
         names = CHANNELS if channels is None else tuple(channels)
