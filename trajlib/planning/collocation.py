@@ -44,6 +44,7 @@ __all__ = [
     "CollocationResult",
     "solve_collocation",
     "DEGREES",
+    "clenshaw_curtis_weights",
 ]
 
 DEGREES = (16, 28, 40, 56, 64)  # polynomial degrees tried in turn
@@ -339,3 +340,29 @@ def _newton(disc, rhs, jac, lv, rv, Z, T, terminal, deadline):
             return Z, T, it, True, "converged"
         r, A = _assemble(disc, rhs, jac, lv, rv, Z, T, terminal)
     return Z, T, MAX_NEWTON, False, "Newton iteration did not converge"
+
+
+def clenshaw_curtis_weights(N: int) -> np.ndarray:
+    """Quadrature weights on :func:`cgl_nodes` (N) for ∫₀¹ f ds, exact for degree ≤ N.
+
+    Clenshaw–Curtis (Trefethen, *Spectral Methods in MATLAB*, ``clencurt``), mapped to
+    [0, 1]; the weights are symmetric, so the order of the nodes does not matter.
+    """
+    if int(N) < 1:
+        raise ValueError(f"`N` is expected to be >= 1, but got {N!r}.")
+    N = int(N)
+    theta = np.pi * np.arange(N + 1) / N
+    w = np.zeros(N + 1)
+    v = np.ones(N - 1)
+    inner = theta[1:-1]
+    if N % 2 == 0:
+        w[0] = w[N] = 1.0 / (N**2 - 1)
+        for k in range(1, N // 2):
+            v -= 2 * np.cos(2 * k * inner) / (4 * k**2 - 1)
+        v -= np.cos(N * inner) / (N**2 - 1)
+    else:
+        w[0] = w[N] = 1.0 / N**2
+        for k in range(1, (N - 1) // 2 + 1):
+            v -= 2 * np.cos(2 * k * inner) / (4 * k**2 - 1)
+    w[1:-1] = 2 * v / N
+    return w / 2
