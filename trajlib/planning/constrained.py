@@ -27,8 +27,9 @@ Every solve ends in one of three outcomes (:class:`ConstrainedOutcome`): converg
 passed the dense check of :func:`trajlib.feasibility`), infeasible (a phase-1 problem that
 minimises the constraint violation with elastic slacks ends above zero; the families with
 slack are named), or failed. Constraints are enforced at the nodes; if the dense check then
-fails, the solve is repeated on a finer polynomial with the limits tightened by a small
-relative margin (:data:`REFINEMENTS`), and the result says how many refinements it took.
+fails, the solve is repeated on a finer polynomial (:data:`CONSTRAINED_DEGREES`) with each
+failing limit tightened by twice its deficit, and the result says how many refinements it
+took and by how much each limit was tightened.
 """
 
 from __future__ import annotations
@@ -57,14 +58,15 @@ from .trajectory import SampledBackend, Trajectory, integrate_attitude
 
 __all__ = [
     "CONSTRAINT_NAMES",
-    "REFINEMENTS",
+    "CONSTRAINED_DEGREES",
+    "INITIAL_TIGHTENING",
     "ConstrainedOutcome",
     "ConstrainedOptions",
     "ConstrainedSolution",
     "ChebyshevBackend",
     "MissingExtraError",
     "solve_constrained",
-    "impulse_bounds",
+    "friction_impulse_margin",
 ]
 
 # Constraint families, in bit order of ConstrainedSolution.active_mask / binding_mask. The
@@ -79,11 +81,25 @@ CONSTRAINT_NAMES = (
     "leg_extension",
     "duration",
 )
-# (degree N, relative tightening of each limit) of the first solve and of each refinement
-# after a failed dense check. Inactive limits are unaffected by the tightening.
-REFINEMENTS = ((28, 1e-2), (40, 2e-2), (56, 5e-2))
+# Polynomial degree of the first solve and of each refinement after a failed dense check.
+CONSTRAINED_DEGREES = (28, 40, 56)
+# Relative tightening of each limit at the nodes in the first solve (N ≥ δ·m·g for the
+# normal force). Between the nodes an active limit is exceeded slightly: by up to 0.4 % of
+# μ for the friction cone near the ends, where N → 0 magnifies the ratio (measured on the
+# `large` grid at degree 28), far less elsewhere. Inactive limits are unaffected.
+INITIAL_TIGHTENING = {
+    "normal_force": 1e-4,
+    "friction": 1e-2,
+    "leg_force": 1e-4,
+    "hip_torque": 1e-4,
+    "leg_length": 1e-4,
+}
+TIGHTENING_SAFETY = 2.0  # a failed family is tightened by this times its dense-check deficit
+MAX_TIGHTENING = 0.1  # relative; beyond it the plan is not the one the limits ask for
+MIN_DEGREE = 8  # the boundary conditions fix 6 coefficients per flat output
 IPOPT_TOL = 1e-10  # IPOPT's overall NLP tolerance (the objective is scaled to ~1)
-IPOPT_MAX_ITER = 500
+IPOPT_MAX_ITER = 200
+ATTRIBUTION_MAX_ITER = 60  # IPOPT iterations of each drop-one phase-1 solve (naming only)
 IPOPT_MU_INIT = 1e-4  # small barrier start: the warm start is near optimal
 ACTIVE_TOL = 1e-6  # a node whose normalised slack is below this makes its family active
 INFEASIBLE_TOL = 1e-6  # phase-1 minimum (sum of normalised slacks) above this: infeasible
@@ -111,8 +127,8 @@ class ConstrainedOptions:
 
     Attributes
     ----------
-    refinements : tuple of (int, float)
-        (degree, relative tightening) of the first solve and of each refinement.
+    degrees : tuple of int
+        Polynomial degree of the first solve and of each refinement.
     tol : float
         IPOPT's NLP tolerance (scaled objective), 1.
     max_iter : int
@@ -123,20 +139,21 @@ class ConstrainedOptions:
         Options of the unconstrained :func:`solve_stance` that seeds the solve.
     """
 
-    refinements: tuple[tuple[int, float], ...] = REFINEMENTS
+    degrees: tuple[int, ...] = CONSTRAINED_DEGREES
     tol: float = IPOPT_TOL
     max_iter: int = IPOPT_MAX_ITER
     time_limit: float = 20.0  # s
     warm: SolverOptions = field(default_factory=SolverOptions)
 
     def __post_init__(self) -> None:
-        if not self.refinements:
-            raise ParameterError("options.refinements", self.refinements, "must not be empty")
-        for N, margin in self.refinements:
-            if not isinstance(N, int | np.integer) or N < 6:
-                raise ParameterError("options.refinements[degree]", N, "must be an int >= 6")
-            if not 0 <= margin < 0.5:
-                raise ParameterError("options.refinements[margin]", margin, "must be in [0, 0.5)")
+        if not self.degrees or not all(
+            isinstance(N, int | np.integer) and N >= MIN_DEGREE for N in self.degrees
+        ):
+            raise ParameterError(
+                "options.degrees",
+                self.degrees,
+                f"must be a non-empty tuple of ints >= {MIN_DEGREE}",
+            )
         tol = check_positive("options.tol", self.tol)
         object.__setattr__(self, "tol", tol)
         if not isinstance(self.max_iter, int | np.integer) or self.max_iter < 1:
@@ -182,10 +199,10 @@ class ConstrainedSolution:
         IPOPT iterations over all attempts (phase 1 included).
     n_nodes : int
         CGL nodes of the final attempt (degree + 1).
-    margin : float
-        Relative tightening of the limits in the final attempt.
+    tightening : dict
+        Relative tightening of each limit at the nodes in the final attempt (family → 1).
     refinements : int
-        Attempts after the first (finer degree, larger margin).
+        Attempts after the first (finer degree, failing limits tightened).
     solver_status : str
         IPOPT's return status of the final attempt.
     warm_start_status : SolveStatus
@@ -208,7 +225,7 @@ class ConstrainedSolution:
     dual_infeasibility: float = math.nan
     iterations: int = 0
     n_nodes: int = 0
-    margin: float = 0.0
+    tightening: dict = field(default_factory=dict)
     refinements: int = 0
     solver_status: str = ""
     warm_start_status: SolveStatus = SolveStatus.ERROR
@@ -414,7 +431,7 @@ def _transcription(
     return _Transcription(N, free_time, elastic, solver, n_x, n_ineq)
 
 
-def _param_vector(problem: StanceProblem, margin: float, scale: float) -> np.ndarray:
+def _param_vector(problem: StanceProblem, tight: dict, scale: float) -> np.ndarray:
     p = problem.params
     b = problem.boundary
     W = problem.weights
@@ -422,29 +439,46 @@ def _param_vector(problem: StanceProblem, margin: float, scale: float) -> np.nda
     out[_P_START], out[_P_END] = b.start, b.end
     out[_P_T] = problem.T if problem.T is not None else 0.0
     out[[_P_M, _P_K, _P_C, _P_L0, _P_G]] = p.m, p.k, p.c, p.l0, p.g
-    out[_P_MU] = p.mu * (1 - margin)
+    out[_P_MU] = p.mu * (1 - tight["friction"])
     out[[_P_W1, _P_W2]] = W
     out[_P_RHO_U], out[_P_RHO_T] = problem.cost.rho_u, problem.rho_t
     out[_P_SCALE] = scale
     return out
 
 
-def _row_bounds(problem: StanceProblem, N: int, margin: float):
-    """Lower and upper bounds of the normalised inequality rows (family by family)."""
+def _row_bounds(problem: StanceProblem, N: int, tight: dict, dropped=()):
+    """Lower and upper bounds of the normalised inequality rows (family by family).
+
+    Families named in ``dropped`` get infinite bounds (phase 1's attribution).
+    """
     p = problem.params
     mg = p.m * p.g
-    tight = 1 - margin
+    F = p.F_max * (1 - tight["leg_force"]) / mg
+    tau = p.tau_max * (1 - tight["hip_torque"]) / (mg * p.l0)
     lo_hi = (
-        (p.l_min * (1 + margin) / p.l0, 1.0),
-        (-p.F_max * tight / mg, p.F_max * tight / mg),
-        (-p.tau_max * tight / (mg * p.l0), p.tau_max * tight / (mg * p.l0)),
-        (0.0, np.inf),
+        (p.l_min * (1 + tight["leg_length"]) / p.l0, 1.0),
+        (-F, F),
+        (-tau, tau),
+        (tight["normal_force"], np.inf),
         (0.0, np.inf),
         (0.0, np.inf),
     )
     lb = np.repeat([a for a, _ in lo_hi], N - 1)
     ub = np.repeat([b for _, b in lo_hi], N - 1)
+    for name in dropped:
+        rows = _family_rows(name, N)
+        if name != "leg_extension":
+            lb[rows] = -np.inf
+        if name != "leg_length":
+            ub[rows] = np.inf
     return lb, ub
+
+
+def _family_rows(name: str, N: int) -> np.ndarray:
+    """Indices of a family's inequality rows (l ≥ l_min and l ≤ l0 share theirs)."""
+    key = "leg_length" if name == "leg_extension" else name
+    idx = [i for i, f in enumerate(_FAMILY_ROWS) if f == key]
+    return np.concatenate([np.arange(i * (N - 1), (i + 1) * (N - 1)) for i in idx])
 
 
 def _n_eq(N: int) -> int:
@@ -508,9 +542,41 @@ def _row_function(N: int, free_time: bool):
     return ca.Function(f"constrained_rows_{N}_{int(free_time)}", [x, p], [bc, rows, J])
 
 
-def _evaluate(problem, N, x, margin):
+_NO_TIGHTENING = dict.fromkeys(INITIAL_TIGHTENING, 0.0)
+
+
+def _limit_scales(params) -> dict[str, float]:
+    """The limit of each tightened family in the units of its feasibility margin."""
+    p = params
+    return {
+        "normal_force": p.m * p.g,
+        "friction": p.mu,
+        "leg_force": p.F_max,
+        "hip_torque": p.tau_max,
+        "leg_length": p.l_min,
+    }
+
+
+def _tightened(tight: dict, margins: dict, params) -> dict | None:
+    """Each failed family tightened by TIGHTENING_SAFETY × its deficit; None past the cap."""
+    scales = _limit_scales(params)
+    out = dict(tight)
+    for name, value in margins.items():
+        if not value >= 0:
+            deficit = -value / scales[name] if np.isfinite(value) else MAX_TIGHTENING
+            out[name] = tight[name] + TIGHTENING_SAFETY * deficit
+    if max(out.values()) > MAX_TIGHTENING:
+        return None
+    return out
+
+
+def _describe(tight: dict) -> str:
+    return ", ".join(f"{k} {v:.2g}" for k, v in tight.items() if v > 0) or "nothing"
+
+
+def _evaluate(problem, N, x, tight):
     fn = _row_function(N, problem.free_time)
-    bc, rows, J = fn(x, _param_vector(problem, margin, 1.0))
+    bc, rows, J = fn(x, _param_vector(problem, tight, 1.0))
     return np.asarray(bc).ravel(), np.asarray(rows).ravel(), float(J)
 
 
@@ -559,32 +625,27 @@ def _reseed(x, N_old: int, N_new: int, free_time: bool):
     return np.append(new, x[6 * (N_old + 1)]) if free_time else new
 
 
-def impulse_bounds(problem: StanceProblem) -> dict[str, float]:
-    """Necessary conditions from the momentum balance over stance, as margins (≥ 0 passes).
+def friction_impulse_margin(problem: StanceProblem) -> float:
+    """A necessary condition of the friction cone from the momentum balance, as a margin.
 
-    With the mass at the hip, ∫T_t dt = m·Δẋ and ∫N dt = m·(Δẏ + g·T). The cone then
-    needs m|Δẋ| ≤ μ·m(Δẏ + gT) and the leg force m(Δẏ + gT) ≤ ∫|F| ≤ F_max·T, for some
-    admissible T (the window's end that is most favourable).
+    With the mass at the hip, ∫T_t dt = m·Δẋ and ∫N dt = m·(Δẏ + g·T) over the stance, so
+    |T_t| ≤ μ·N everywhere needs |Δẋ| ≤ μ·(Δẏ + g·T). The most favourable admissible T is
+    the fixed T or the end of the free-time window. A negative margin proves that no plan
+    meets the cone, at any degree.
 
     Returns
     -------
-    dict
-        ``friction``: μ − |Δẋ|/(Δẏ + g·T_max) (1); ``leg_force``: F_max·T − m(Δẏ + g·T) at
-        the most favourable admissible T (N·s).
+    float
+        μ − |Δẋ| / (Δẏ + g·T_max), 1 (≥ 0 passes).
     """
-    from ..model.coords import polar_to_cartesian
+    from ..model.coords import polar_to_cartesian  # model layer, below planning
 
     p = problem.params
     b = problem.boundary
-    v0 = np.array(polar_to_cartesian(*b.start[[0, 1, 2, 3]])[2:])
-    v1 = np.array(polar_to_cartesian(*b.end[[0, 1, 2, 3]])[2:])
-    dvx, dvy = v1 - v0
-    Ts = (problem.T, problem.T) if not problem.free_time else _time_window(problem)
-    T_hi = max(Ts)
-    friction = p.mu - abs(dvx) / (dvy + p.g * T_hi)
-    # F_max·T − m(Δẏ + gT) grows with T when F_max > m g: best at the largest T.
-    leg = max((p.F_max - p.m * p.g) * T - p.m * dvy for T in Ts)
-    return {"friction": float(friction), "leg_force": float(leg)}
+    _, _, dx0, dy0 = polar_to_cartesian(*b.start[:4])
+    _, _, dx1, dy1 = polar_to_cartesian(*b.end[:4])
+    T_hi = problem.T if not problem.free_time else _time_window(problem)[1]
+    return float(p.mu - abs(dx1 - dx0) / (dy1 - dy0 + p.g * T_hi))
 
 
 # --- the solve ----------------------------------------------------------------------------
@@ -600,7 +661,8 @@ def solve_constrained(
     The unconstrained optimum (``warm_start``, else :func:`solve_stance` with
     ``options.warm``; the closed-form quintic if that fails) seeds the solve. A converged
     NLP is checked by :func:`trajlib.feasibility` on its dense grid; a failed check
-    triggers the next entry of ``options.refinements`` (finer polynomial, tighter limits).
+    triggers the next degree of ``options.degrees``, with each failing limit tightened by
+    :data:`TIGHTENING_SAFETY` times its deficit.
     A failed NLP is followed by a phase-1 problem (minimise the normalised violation with
     elastic slacks): a minimum above :data:`INFEASIBLE_TOL` is the infeasible outcome, with
     the families that carry slack named; a feasible phase-1 point restarts the NLP once.
@@ -649,24 +711,25 @@ class _Solve:
 
     def __init__(self, problem, options, warm_start, deadline):
         self.pr, self.opt, self.deadline = problem, options, deadline
-        N0 = options.refinements[0][0]
+        N0 = options.degrees[0]
         self.x, self.J0 = _seed(problem, warm_start, N0)
         if np.isfinite(self.J0) and self.J0 > 0:
             self.scale = float(self.J0)
         else:
-            self.scale = max(_evaluate(problem, N0, self.x, 0.0)[2], 1.0)
+            self.scale = max(_evaluate(problem, N0, self.x, _NO_TIGHTENING)[2], 1.0)
         self.iterations = 0
 
-    def _nlp(self, N, elastic):
+    def _nlp(self, N, elastic, max_iter=None):
         o = self.opt
-        return _transcription(N, self.pr.free_time, elastic, o.tol, o.max_iter, o.time_limit)
+        it = o.max_iter if max_iter is None else max_iter
+        return _transcription(N, self.pr.free_time, elastic, o.tol, it, o.time_limit)
 
-    def _call(self, N, margin, x0, elastic=False) -> _Attempt:
-        lb_rows, ub_rows = _row_bounds(self.pr, N, margin)
+    def _call(self, N, tight, x0, elastic=False, dropped=()) -> _Attempt:
+        lb_rows, ub_rows = _row_bounds(self.pr, N, tight, dropped)
         lbx, ubx = _x_bounds(self.pr, N)
         x0 = np.clip(x0[: lbx.size], lbx, ubx)
         if elastic:
-            _, rows, _ = _evaluate(self.pr, N, x0, margin)
+            _, rows, _ = _evaluate(self.pr, N, x0, tight)
             sig0 = np.maximum(np.maximum(lb_rows - rows, rows - ub_rows), 0.0) + ACTIVE_TOL
             x0 = np.concatenate([x0, sig0])
             lbx = np.concatenate([lbx, np.zeros(sig0.size)])
@@ -676,16 +739,17 @@ class _Solve:
         else:
             lbg = np.concatenate([np.zeros(_n_eq(N)), lb_rows])
             ubg = np.concatenate([np.zeros(_n_eq(N)), ub_rows])
-        pv = _param_vector(self.pr, margin, self.scale)
-        r = _run(self._nlp(N, elastic), x0, pv, lbx, ubx, lbg, ubg, self.deadline)
+        pv = _param_vector(self.pr, tight, self.scale)
+        nlp = self._nlp(N, elastic, ATTRIBUTION_MAX_ITER if dropped else None)
+        r = _run(nlp, x0, pv, lbx, ubx, lbg, ubg, self.deadline)
         self.iterations += r.iterations
         return r
 
-    def _common(self, N, margin, attempt, r: _Attempt) -> dict:
+    def _common(self, N, tight, attempt, r: _Attempt) -> dict:
         return dict(
             iterations=self.iterations,
             n_nodes=N + 1,
-            margin=margin,
+            tightening=dict(tight),
             refinements=attempt,
             solver_status=r.status,
             dual_infeasibility=r.inf_du,
@@ -696,56 +760,74 @@ class _Solve:
         return r.status == "Maximum_WallTime_Exceeded" or time.perf_counter() > self.deadline
 
     def run(self) -> dict:
-        N_prev = self.opt.refinements[0][0]
+        proof = friction_impulse_margin(self.pr)
+        if proof < 0:
+            return dict(
+                outcome=ConstrainedOutcome.INFEASIBLE,
+                message=(
+                    "infeasible: the horizontal momentum change needs more friction than the "
+                    f"cone allows for any admissible T (friction impulse margin {proof:.3g})"
+                ),
+                active=("friction",),
+                binding=("friction",),
+                unconstrained_cost=float(self.J0),
+            )
+        N_prev = self.opt.degrees[0]
         last: dict = {}
-        for attempt, (N, margin) in enumerate(self.opt.refinements):
+        tight = dict(INITIAL_TIGHTENING)
+        for attempt, N in enumerate(self.opt.degrees):
             if N != N_prev:
                 self.x = _reseed(self.x, N_prev, N, self.pr.free_time)
             N_prev = N
-            r = self._call(N, margin, self.x)
+            r = self._call(N, tight, self.x)
             if r.status not in _ACCEPTED:
                 if self._timed_out(r):
-                    return self._timeout(N, margin, attempt, r)
-                verdict = self._phase_one(N, margin, attempt, r)
+                    return self._timeout(N, tight, attempt, r)
+                verdict = self._phase_one(N, tight, attempt, r)
                 if verdict is not None:
                     return verdict
-                r = self._call(N, margin, self.x)  # restart from the phase-1 point
+                r = self._call(N, tight, self.x)  # restart from the phase-1 point
                 if r.status not in _ACCEPTED:
                     return dict(
                         outcome=ConstrainedOutcome.FAILED,
                         message=(
-                            f"IPOPT: {r.status} at degree {N}, although phase 1 found a point "
-                            "that meets every limit"
+                            f"IPOPT: {r.status} at degree {N} with the limits tightened by "
+                            f"{_describe(tight)}, although phase 1 found a plan at degree {N} "
+                            "that meets the true limits at the nodes"
                         ),
-                        **self._common(N, margin, attempt, r),
+                        **self._common(N, tight, attempt, r),
                     )
             self.x = r.x
-            last = self._result(N, margin, attempt, r)
+            last = self._result(N, tight, attempt, r)
             if last["feasibility"].feasible:
                 return last
+            tight = _tightened(tight, last["feasibility"].margins, self.pr.params)
+            if tight is None:
+                break
         worst = min(last["feasibility"].margins.items(), key=lambda kv: kv[1])
         last.update(
             outcome=ConstrainedOutcome.FAILED,
             message=(
-                f"the dense feasibility check still fails after {len(self.opt.refinements) - 1}"
-                f" refinement(s): {worst[0]} margin {worst[1]:.3g}"
+                f"the dense feasibility check still fails after {last['refinements']} "
+                f"refinement(s): {worst[0]} margin {worst[1]:.3g} with the limits tightened by "
+                f"{_describe(last['tightening'])}"
             ),
             trajectory=None,
             cost=math.nan,
         )
         return last
 
-    def _timeout(self, N, margin, attempt, r) -> dict:
+    def _timeout(self, N, tight, attempt, r) -> dict:
         return dict(
             outcome=ConstrainedOutcome.FAILED,
             message=f"time limit of {self.opt.time_limit:g} s passed (IPOPT: {r.status})",
-            **self._common(N, margin, attempt, r),
+            **self._common(N, tight, attempt, r),
         )
 
-    def _result(self, N, margin, attempt, r: _Attempt) -> dict:
+    def _result(self, N, tight, attempt, r: _Attempt) -> dict:
         pr = self.pr
-        bc, rows, J = _evaluate(pr, N, r.x, margin)
-        lb_rows, ub_rows = _row_bounds(pr, N, margin)
+        bc, rows, J = _evaluate(pr, N, r.x, tight)
+        lb_rows, ub_rows = _row_bounds(pr, N, tight)
         fam = _families(rows, lb_rows, ub_rows, N, ACTIVE_TOL)
         T = float(r.x[6 * (N + 1)]) if pr.free_time else float(pr.T)
         active = [n for n in CONSTRAINT_NAMES[:-1] if fam[n][1]]
@@ -760,13 +842,14 @@ class _Solve:
         if rep.feasible:
             outcome = ConstrainedOutcome.CONVERGED
             message = (
-                f"converged (IPOPT: {r.status}) at degree {N}, margin {margin:g}{refined}; "
+                f"converged (IPOPT: {r.status}) at degree {N}, limits tightened by "
+                f"{_describe(tight)}{refined}; "
                 f"active: {', '.join(active) or 'none'}"
             )
         else:
             outcome = ConstrainedOutcome.FAILED
             bad = {k: round(float(v), 6) for k, v in rep.margins.items() if not v >= 0}
-            message = f"dense check failed at degree {N}, margin {margin:g}: {bad}"
+            message = f"dense check failed at degree {N}: {bad}"
         return dict(
             outcome=outcome,
             message=message,
@@ -778,47 +861,70 @@ class _Solve:
             feasibility=rep,
             max_violation=max(max(v for v, _ in fam.values()), 0.0),
             bc_residual=float(np.max(np.abs(bc))),
-            **self._common(N, margin, attempt, r),
+            **self._common(N, tight, attempt, r),
         )
 
-    def _phase_one(self, N, margin, attempt, failed: _Attempt) -> dict | None:
-        """Infeasible or failed outcome, or ``None`` (and ``self.x`` feasible) to restart."""
-        r = self._call(N, margin, failed.x, elastic=True)
-        common = self._common(N, margin, attempt, failed)
-        if r.status not in _ACCEPTED:
-            msg = f"IPOPT: {failed.status}; phase 1 did not converge either ({r.status})"
-            if self._timed_out(r):
-                return self._timeout(N, margin, attempt, r)
+    def _phase_one(self, N, tight, attempt, failed: _Attempt) -> dict | None:
+        """Infeasible or failed outcome, or ``None`` (and ``self.x`` feasible) to restart.
+
+        Phase 1 judges the true limits (no tightening): a tightened problem without a plan is
+        not evidence that the hopper has none.
+        """
+        common = self._common(N, tight, attempt, failed)
+        r, total, sig = self._elastic(N, failed.x, ())
+        if r is None or r.status not in _ACCEPTED:
+            if r is not None and self._timed_out(r):
+                return self._timeout(N, tight, attempt, r)
+            status = "not run" if r is None else r.status
+            msg = f"IPOPT: {failed.status}; phase 1 did not converge either ({status})"
             return dict(outcome=ConstrainedOutcome.FAILED, message=msg, **common)
-        x = r.x[: 6 * (N + 1) + int(self.pr.free_time)]
-        sig = r.x[x.size :]
-        total = float(np.sum(sig))
         if total <= INFEASIBLE_TOL:
-            self.x = x
+            self.x = r.x[: 6 * (N + 1) + int(self.pr.free_time)]
             return None
-        per = {}
-        for i, name in enumerate(_FAMILY_ROWS):
-            per[name] = per.get(name, 0.0) + float(np.sum(sig[i * (N - 1) : (i + 1) * (N - 1)]))
-        # The length rows hold both bounds: name the one that is violated.
-        if per["leg_length"] > 0:
-            _, rows, _ = _evaluate(self.pr, N, x, margin)
-            if np.max(rows[: N - 1]) > 1.0:
-                per["leg_extension"] = per.pop("leg_length")
-        binding = tuple(
-            k for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v > INFEASIBLE_TOL
-        )
-        physics = [
-            f"{k} impulse margin {v:.3g}" for k, v in impulse_bounds(self.pr).items() if v < 0
-        ]
-        why = f"; necessary momentum condition fails: {', '.join(physics)}" if physics else ""
+        binding, how = self._attribute(N, r.x[: sig.size and -sig.size], sig)
+        common["iterations"] = self.iterations
         return dict(
             outcome=ConstrainedOutcome.INFEASIBLE,
             message=(
-                f"infeasible (IPOPT: {failed.status}; phase-1 minimum violation {total:.3g} "
-                f"at degree {N}): binding {', '.join(binding)}{why}"
+                f"infeasible (IPOPT: {failed.status}; phase-1 minimum violation {total:.3g} at "
+                f"degree {N}): binding {', '.join(binding)} ({how})"
             ),
             active=binding,
             binding=binding,
             max_violation=float(np.max(sig)),
             **common,
         )
+
+    def _elastic(self, N, x0, dropped):
+        """Phase 1 at the true limits without ``dropped``: (attempt, Σσ, σ by row)."""
+        r = self._call(N, _NO_TIGHTENING, x0, elastic=True, dropped=dropped)
+        n = 6 * (N + 1) + int(self.pr.free_time)
+        sig = r.x[n:]
+        return r, float(np.sum(sig)) if r.status in _ACCEPTED else math.inf, sig
+
+    def _attribute(self, N, x, sig) -> tuple[tuple[str, ...], str]:
+        """The families whose removal alone restores feasibility, else those with slack."""
+        per = {}
+        for name in CONSTRAINT_NAMES[:-1]:
+            v = float(np.sum(sig[_family_rows(name, N)]))
+            per[name] = v
+        if per["leg_length"] > 0:  # one slack serves both length bounds: split it
+            _, rows, _ = _evaluate(self.pr, N, x, _NO_TIGHTENING)
+            upper = bool(np.max(rows[: N - 1]) > 1.0)
+            per["leg_extension" if upper else "leg_length"] = per["leg_length"]
+            per["leg_length" if upper else "leg_extension"] = 0.0
+        else:
+            per["leg_extension"] = 0.0
+        with_slack = [
+            k for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v > INFEASIBLE_TOL
+        ]
+        alone = []
+        for name in with_slack + [k for k in per if k not in with_slack]:
+            r, total, _ = self._elastic(N, x, (name,))
+            if r.status in _ACCEPTED and total <= INFEASIBLE_TOL:
+                alone.append(name)
+        if len(alone) == 1:
+            return tuple(alone), "relaxing it alone restores a feasible plan"
+        if alone:
+            return tuple(alone), "relaxing any one of them alone restores a feasible plan"
+        return tuple(with_slack), "no single limit's removal restores a feasible plan"
