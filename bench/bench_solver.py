@@ -2,7 +2,8 @@
 
 Run: ``python bench/bench_solver.py [--repeats N]``. Prints medians over repeats and the
 ratio of each collocation solve to solve_bvp on the same problem in the same run (this
-machine is noisy, so only same-run ratios compare).
+machine is noisy, so only same-run ratios compare), and the constrained stance solve
+(``trajlib.solve_constrained``, the ``constrained`` extra) beside the unconstrained one.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ import trajlib as tl
 
 TOL = 1e-6
 RHO_U = 1e4  # 1/s², the library's default effort weight
+# A grid point of the `large` preset whose unconstrained plan slips (friction margin -0.75).
+SLIP_INPUTS = {"gamma": 0.04, "dx": 0.55, "dl": -2.5125, "gait_dx": 0.5, "gait_apex": 0.8}
+TIGHT_TORQUE = 2.0  # N·m: a hip-torque limit that binds at SLIP_INPUTS (peak 2.6 N·m)
 CLOSED_FORM_SETS = 1_000_000
 
 
@@ -43,6 +47,45 @@ def stance_cases(params, boundary):
                         boundary, params, tl.StanceCost(rho_u=rho_u), T=T, attitude=attitude
                     ),
                 )
+
+
+def constrained_cases(params, boundary):
+    """(name, problem) of the constrained benchmark: nothing binds, friction, torque."""
+    cost = tl.StanceCost(rho_u=RHO_U)
+    yield "nominal, nothing binds", tl.StanceProblem(boundary, params, cost)
+    slip = tl.problem_from_inputs(SLIP_INPUTS, params, cost, "consistent", False)
+    yield "large-preset point, friction binds", slip
+    torque = replace(slip, params=replace(params, tau_max=TIGHT_TORQUE))
+    yield f"same, tau_max = {TIGHT_TORQUE:g} N*m binds too", torque
+
+
+def bench_constrained(params, boundary, options, repeats: int) -> None:
+    """Median constrained solve beside the unconstrained one, same problems, same run."""
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        print("constrained: skipped (casadi is not installed: the `constrained` extra)")
+        return
+    print(
+        f"{'constrained stance, free T, rho_u=1e4':48s} {'unconstr.':>10s} {'seeded':>10s} "
+        f"{'total':>10s} {'ratio':>7s}"
+    )
+    for name, pr in constrained_cases(params, boundary):
+        u = tl.solve_stance(pr, options)
+        c = tl.solve_constrained(pr, warm_start=u)  # also builds and caches the NLP
+        if not c.success:
+            print(f"{name:48s} {c.outcome.name}: {c.message}")
+            continue
+        t_u = median_time(lambda pr=pr: tl.solve_stance(pr, options), repeats)
+        t_s = median_time(lambda pr=pr, u=u: tl.solve_constrained(pr, warm_start=u), repeats)
+        t_c = median_time(lambda pr=pr: tl.solve_constrained(pr), repeats)
+        active = ", ".join(c.active) or "none"
+        print(
+            f"{name:48s} {1e3 * t_u:10.1f} {1e3 * t_s:10.1f} {1e3 * t_c:10.1f} "
+            f"{t_c / t_u:7.1f}   active: {active}, refinements {c.refinements}"
+        )
+    print("total = solve_constrained(problem), its own unconstrained warm start included;")
+    print("seeded = given the unconstrained solution; ratio = total / unconstrained")
 
 
 def main(argv=None) -> None:
@@ -73,6 +116,7 @@ def main(argv=None) -> None:
     t_cold = median_time(lambda: tl.solve_stance(near, colloc), args.repeats)
     name = "stance free T, rho_u=1e4, warm-started"
     print(f"{name:48s} {1e3 * t_w:10.1f}   (cold {1e3 * t_cold:.1f}, ratio {t_cold / t_w:.1f})")
+    bench_constrained(params, boundary, colloc, args.repeats)
     # Flight: the paper's 6-ODE BVP against the closed form.
     lo = tl.LiftoffState(gamma=-0.089, dgamma=-0.364, dx=0.4, dy=2.43)
     plan = tl.plan_flight(lo, 0.089, params)

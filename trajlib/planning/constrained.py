@@ -84,12 +84,13 @@ CONSTRAINT_NAMES = (
 # Polynomial degree of the first solve and of each refinement after a failed dense check.
 CONSTRAINED_DEGREES = (28, 40, 56)
 # Relative tightening of each limit at the nodes in the first solve (N ≥ δ·m·g for the
-# normal force). Between the nodes an active limit is exceeded slightly: by up to 0.4 % of
-# μ for the friction cone near the ends, where N → 0 magnifies the ratio (measured on the
-# `large` grid at degree 28), far less elsewhere. Inactive limits are unaffected.
+# normal force). Between the nodes an active limit is exceeded slightly. For the friction
+# cone near the ends, where N → 0 magnifies |T_t|/N, the excess at degree 28 is 1.4 % of μ
+# (median) to 2.5 % (largest) on the `large` grid (docs/solver.md); far less for the other
+# limits. Inactive limits are unaffected.
 INITIAL_TIGHTENING = {
     "normal_force": 1e-4,
-    "friction": 1e-2,
+    "friction": 3e-2,
     "leg_force": 1e-4,
     "hip_torque": 1e-4,
     "leg_length": 1e-4,
