@@ -2,19 +2,20 @@
 
 Direct pseudospectral transcription of :class:`~trajlib.planning.stance_problem.StanceProblem`
 on Chebyshev–Gauss–Lobatto nodes, solved by IPOPT through CasADi (the optional extra
-``constrained``). The unknowns are the flat outputs l and γ at the N+1 CGL nodes of one
-degree-N polynomial each (and T, if free). The stance dynamics are flat, so every state,
-input and force is a function of these values and their spectral derivatives: there are
-no dynamics defects, only the 12 boundary conditions and the path constraints
+``constrained``). The unknowns are the flat states Y = [l, γ, l̇, γ̇, l̈, γ̈] at the N+1 CGL
+nodes (and T, if free), tied by the spectral derivative D·Y_k = T·Y_{k+1}, so l and γ are
+one degree-N polynomial each. The stance dynamics are flat, so every input and force is a
+pointwise function of Y: there are no dynamics defects, only the 12 boundary conditions and
+the path constraints
 
     N ≥ 0,   |T_t| ≤ μ·N,   |F| ≤ F_max,   |τ| ≤ τ_max,   l_min ≤ l ≤ l0
 
 at the interior nodes (the two end nodes are fixed by the boundary conditions: in the
 ``consistent`` convention F = τ = N = T_t = 0 and l = l0 there, so every row would read
-0 ≤ 0). The cost J = ∫(wᵀWw + ρ_u·e + ρ_t)dt is evaluated with Gauss–Legendre quadrature
-on N+1 points, exact for the jerk term (degree 2N − 6) and spectrally accurate for the
-effort term. Where no constraint binds the optimum is the indirect solution's to the
-discretisation error of degree N (≈1e-9 at the default degree).
+0 ≤ 0). In J = ∫(wᵀWw + ρ_u·e + ρ_t)dt the jerk term is an exact quadratic form
+(Gauss–Legendre on N+1 points) and the effort term Clenshaw–Curtis on the nodes. Where no
+constraint binds the optimum is the indirect solution's to the discretisation error of
+degree N (T to 1e-11, l and γ to 1e-9 at the default degree 28).
 
 The friction cone is imposed in its physical form μ·N ∓ T_t ≥ 0 at every interior node,
 including the ends where N is small. That is stronger than :func:`trajlib.feasibility`,
@@ -24,9 +25,10 @@ at touchdown and liftoff depend on the free jerk there, so the cone can always b
 the first instant; whether it can be met over the whole stance is what the solve decides.
 
 Every solve ends in one of three outcomes (:class:`ConstrainedOutcome`): converged (and
-passed the dense check of :func:`trajlib.feasibility`), infeasible (a phase-1 problem that
-minimises the constraint violation with elastic slacks ends above zero; the families with
-slack are named), or failed. Constraints are enforced at the nodes; if the dense check then
+passed the dense check of :func:`trajlib.feasibility`), infeasible (proved by the momentum
+balance, :func:`friction_impulse_margin`, or a phase-1 problem at the true limits that
+minimises the violation with elastic slacks ends above zero; the binding families are
+named), or failed. Constraints are enforced at the nodes; if the dense check then
 fails, the solve is repeated on a finer polynomial (:data:`CONSTRAINED_DEGREES`) with each
 failing limit tightened by twice its deficit, and the result says how many refinements it
 took and by how much each limit was tightened.
@@ -708,7 +710,7 @@ def solve_constrained(
 
 
 class _Solve:
-    """One constrained solve: the attempts of ``options.refinements`` and phase 1."""
+    """One constrained solve: the attempts at ``options.degrees`` and phase 1."""
 
     def __init__(self, problem, options, warm_start, deadline):
         self.pr, self.opt, self.deadline = problem, options, deadline
