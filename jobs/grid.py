@@ -96,7 +96,7 @@ _TOP_KEYS = {
     "heldout",
 }
 _SECTION_KEYS = {
-    "problem": {"convention", "attitude"},
+    "problem": {"convention", "attitude", "constrained"},
     "params": {f.name for f in fields(HopperParams)},
     "cost": {f.name for f in fields(StanceCost)},
     "solver": {f.name for f in fields(SolverOptions)},
@@ -156,6 +156,7 @@ class GridSpec:
     time_samples: int
     shard_size: int
     heldout: HeldoutSpec
+    constrained: bool = False  # solve with the path limits (trajlib.solve_constrained)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -175,7 +176,9 @@ class GridSpec:
         return {
             "name": self.name,
             "description": self.description,
-            "problem": {"convention": self.convention, "attitude": self.attitude},
+            # "constrained" only when set, so the digests of earlier specs do not change.
+            "problem": {"convention": self.convention, "attitude": self.attitude}
+            | ({"constrained": True} if self.constrained else {}),
             "params": self.params.to_dict(),
             "cost": {f.name: getattr(self.cost, f.name) for f in fields(StanceCost)},
             "solver": {f.name: getattr(self.solver, f.name) for f in fields(SolverOptions)},
@@ -425,6 +428,12 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
             f"`problem.convention` must be one of {CONVENTIONS}, but got {convention!r}."
         )
     attitude = _boolean(problem.get("attitude", False), "problem.attitude")
+    constrained = _boolean(problem.get("constrained", False), "problem.constrained")
+    if constrained and attitude:
+        raise GridSpecError(
+            "`problem.constrained = true` needs `problem.attitude = false`: the constrained "
+            "solve has no attitude targets."
+        )
     params = _build(HopperParams, _table(raw, "params"), "params")
     cost = _build(StanceCost, _table(raw, "cost"), "cost")
     solver = _build(SolverOptions, _table(raw, "solver"), "solver")
@@ -490,6 +499,7 @@ def parse_spec(raw: dict[str, Any]) -> GridSpec:
         cost=cost,
         convention=convention,
         attitude=attitude,
+        constrained=constrained,
         solver=solver,
         time_samples=ts,
         shard_size=ss,

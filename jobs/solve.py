@@ -14,11 +14,14 @@ import numpy as np
 
 from trajlib import (
     BRANCH_CODES,
+    CONSTRAINED_CODES,
     FLAT_ORDERS,
     MARGIN_NAMES,
     MESSAGE_BYTES,
     METHOD_CODES,
     SEED_CODES,
+    ConstrainedOptions,
+    ConstrainedOutcome,
     SolveStatus,
     Trajectory,
     empty_records,
@@ -26,6 +29,7 @@ from trajlib import (
     feasibility,
     phase_inputs,
     psi_drift,
+    solve_constrained,
     solve_stance,
 )
 
@@ -71,6 +75,26 @@ def _message(text: str) -> bytes:
     return str(text).encode("ascii", "replace")[:MESSAGE_BYTES]
 
 
+def _constrain(spec: GridSpec, problem, sol, out: dict, i: int):
+    """The constrained plan of a converged unconstrained solve; records its outcome.
+
+    Returns (status, message, trajectory, duration, cost): the constrained plan where it
+    converged, else a failed status (infeasible or failed) with the solver's message.
+    """
+    options = ConstrainedOptions(time_limit=spec.solver.time_limit, warm=spec.solver)
+    c = solve_constrained(problem, options, warm_start=sol)
+    out["active_mask"][i] = c.active_mask
+    if c.success:
+        out["constrained"][i] = CONSTRAINED_CODES["converged"]
+        return SolveStatus.CONVERGED, c.message, c.trajectory, c.duration, c.cost
+    if c.outcome == ConstrainedOutcome.INFEASIBLE:
+        out["constrained"][i] = CONSTRAINED_CODES["infeasible"]
+        out["binding_mask"][i] = c.binding_mask  # the limits no plan can meet together
+        return SolveStatus.CONSTRAINED_INFEASIBLE, c.message, None, c.duration, c.cost
+    out["constrained"][i] = CONSTRAINED_CODES["failed"]
+    return SolveStatus.CONSTRAINED_FAILED, c.message, None, c.duration, c.cost
+
+
 def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
     """Solve a shard's points in order, each warm-started from the last converged one.
 
@@ -96,27 +120,29 @@ def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
     warm, warm_id = None, -1
     for i, (pid, x) in enumerate(zip(task.ids, task.points, strict=True)):
         t0 = time.perf_counter()
+        sol = None
         try:
             problem = spec.problem(x)
             sol = solve_stance(problem, spec.solver, warm_start=warm)
             status, message = sol.status, sol.message
-            if sol.success:
-                flat, psi = samples_of(sol.trajectory, s, problem.dpsi0)
+            plan, duration, cost = sol.trajectory, sol.duration, sol.cost
+            if sol.success and spec.constrained:
+                status, message, plan, duration, cost = _constrain(spec, problem, sol, out, i)
+            if status == SolveStatus.CONVERGED:
+                flat, psi = samples_of(plan, s, problem.dpsi0)
                 if np.all(np.isfinite(flat)) and np.all(np.isfinite(psi)):
-                    stored = entry_trajectory(
-                        s, flat, psi, sol.duration, problem.params, problem.dpsi0
-                    )
+                    stored = entry_trajectory(s, flat, psi, duration, problem.params, problem.dpsi0)
                     rep = feasibility(stored)
                     out["flat"][i], out["psi"][i] = flat, psi
                     for m in MARGIN_NAMES:
                         out[f"margin_{m}"][i] = rep.margins[m]
                     out["feasible"][i] = int(rep.feasible)
-                    out["cost"][i] = sol.cost
+                    out["cost"][i] = cost
                 else:
                     status, message = SolveStatus.NONFINITE, "samples contain non-finite values"
             out["max_residual"][i] = sol.max_residual
             out["bc_residual"][i] = sol.bc_residual
-            out["duration"][i] = sol.duration
+            out["duration"][i] = duration
             out["iterations"][i] = sol.iterations
             out["branch"][i] = BRANCH_CODES.get(sol.branch, 0)
             out["n_nodes"][i] = sol.n_nodes
@@ -128,6 +154,6 @@ def solve_shard(spec: GridSpec, task: ShardTask) -> dict[str, np.ndarray]:
         out["status"][i] = int(status)
         out["message"][i] = _message(message)
         out["solve_time"][i] = time.perf_counter() - t0
-        if status == SolveStatus.CONVERGED:
+        if sol is not None and sol.success:  # the unconstrained optimum seeds the next point
             warm, warm_id = sol, int(pid)
     return out

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY  # validate: fails; damaged
+from trajlib import CONSTRAINED_CODES, CONSTRAINT_NAMES
 from trajlib.library import (
     ERROR_CHANNELS,
     MARGIN_NAMES,
@@ -44,7 +45,7 @@ DATA = Path(__file__).parent / "data"
 # One committed library per schema version; the newest is the one damaged below. Rebuild
 # with: python -m jobs.build_library build tests/data/tiny.toml -j 1 --no-progress \
 #       --out tests/data/stance-library-<version>.h5
-COMMITTED_VERSIONS = ("1.0.0", "1.1.0")
+COMMITTED_VERSIONS = ("1.0.0", "1.1.0", "1.2.0")
 COMMITTED = DATA / f"stance-library-{SCHEMA_VERSION}.h5"
 REPO = Path(__file__).resolve().parents[1]
 
@@ -103,6 +104,15 @@ def test_committed_library_reads_and_validates(version):
             lib.records["warm_from"] >= 0, lib.records["seed"] == SEED_CODES["warm"]
         )
         assert np.all(lib.records["method"] == METHOD_CODES["collocation"])
+    if version < "1.2.0":  # before the constrained records: read as 0, an unconstrained build
+        for name in ("constrained", "active_mask", "binding_mask"):
+            assert np.all(lib.records[name] == 0)
+    else:  # built with problem.constrained and mu = 0.5: every entry a converged constrained plan
+        assert lib.grid_spec["problem"]["constrained"] is True and lib.params.mu == 0.5
+        assert np.all(lib.records["constrained"] == CONSTRAINED_CODES["converged"])
+        friction = 1 << CONSTRAINT_NAMES.index("friction")
+        assert np.any(lib.records["active_mask"] & friction)
+        assert np.all(lib.records["binding_mask"] == 0)
     rep = validate_library(path)
     assert rep.ok, rep.problems
     assert _validate_cli(path).returncode == 0

@@ -16,6 +16,7 @@ Every public name is re-exported here; import from ``trajlib``.
 from ._version import __version__ as __version__
 from .library import (
     BRANCH_CODES,
+    CONSTRAINED_CODES,
     DEFAULT_TIME_SAMPLES,
     ERROR_CHANNELS,
     ERROR_UNITS,
@@ -179,6 +180,7 @@ from .sim import (
 )
 
 __all__ = [
+    "CONSTRAINED_CODES",
     "PARAM_UNITS",
     "Actuation",
     "actuation_stats",

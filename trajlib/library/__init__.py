@@ -48,6 +48,7 @@ from .read import (
 from .schema import (
     BRANCH_CODES,
     CHUNK_TARGET_BYTES,
+    CONSTRAINED_CODES,
     DEFAULT_TIME_SAMPLES,
     ERROR_CHANNELS,
     ERROR_UNITS,
@@ -87,6 +88,7 @@ from .write import (
 )
 
 __all__ = [
+    "CONSTRAINED_CODES",
     "CHUNK_TARGET_BYTES",
     "GZIP_LEVEL",
     "HDF5_LIBVER",

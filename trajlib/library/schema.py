@@ -54,9 +54,11 @@ LibraryCorruptError: a reader sees only this tree, never a bare RuntimeError or 
 from __future__ import annotations
 
 from ..model.errors import TrajlibError
+from ..planning.constrained import CONSTRAINT_NAMES
 from ..planning.trajectory import CHANNEL_UNITS
 
 __all__ = [
+    "CONSTRAINED_CODES",
     "MESSAGE_BYTES",
     "HDF5_LIBVER",
     "GZIP_LEVEL",
@@ -91,7 +93,7 @@ __all__ = [
 ]
 
 SCHEMA_NAME = "hopper-trajlib/stance-library"
-SCHEMA_VERSION = "1.1.0"  # semver: readers accept any 1.x; a new major breaks them
+SCHEMA_VERSION = "1.2.0"  # semver: readers accept any 1.x; a new major breaks them
 SUPPORTED_MAJOR = 1
 DEFAULT_TIME_SAMPLES = 101  # normalised-time samples per entry, s = linspace(0, 1, 101)
 FLAT_OUTPUTS = ("l", "gamma")
@@ -111,6 +113,8 @@ BRANCH_CODES = {"": 0, "fixed": 1, "primary": 2, "outside-window": 3}
 # (the solve raised before choosing, or a 1.0 file, which has neither dataset).
 SEED_CODES = {"": 0, "warm": 1, "exact": 2, "homotopy": 3}
 METHOD_CODES = {"": 0, "collocation": 1, "solve_bvp": 2}
+# /records/constrained: 0 = an unconstrained library (or a file before 1.2).
+CONSTRAINED_CODES = {"": 0, "converged": 1, "infeasible": 2, "failed": 3}
 HELDOUT_MIDPOINT = 0  # /heldout/kind: a cell midpoint
 HELDOUT_RANDOM = 1  # /heldout/kind: a uniformly random point
 HDF5_LIBVER = ("v110", "v110")  # v2 object headers: metadata checksums; h5dump >= 1.10
@@ -158,6 +162,26 @@ RECORD_FIELDS: dict[str, tuple[str, str, str]] = {
         + " (added in 1.1)",
     ),
     "feasible": ("i1", "1", "1 if every feasibility margin is >= 0"),
+    "constrained": (
+        "i1",
+        "1",
+        "constrained solve (problem.constrained): "
+        + ", ".join(f"{v} = {k!r}" for k, v in CONSTRAINED_CODES.items())
+        + " (added in 1.2)",
+    ),
+    "active_mask": (
+        "u1",
+        "1",
+        "bit i set: limit CONSTRAINT_NAMES[i] active in the constrained plan, with "
+        + ", ".join(f"{i} = {n!r}" for i, n in enumerate(CONSTRAINT_NAMES))
+        + " (added in 1.2)",
+    ),
+    "binding_mask": (
+        "u1",
+        "1",
+        "bit i set: limit CONSTRAINT_NAMES[i] makes the constrained problem infeasible "
+        "(added in 1.2)",
+    ),
     **{
         f"margin_{m}": ("f8", MARGIN_UNITS[m], f"feasibility margin {m} (>= 0 passes)")
         for m in MARGIN_NAMES
@@ -166,7 +190,13 @@ RECORD_FIELDS: dict[str, tuple[str, str, str]] = {
 NONDETERMINISTIC = ("records/solve_time", "heldout/solve_time")
 # Record fields added after 1.0, with the minor version that added them: a reader fills
 # them with 0 (unknown) when reading an older 1.x file.
-RECORD_FIELDS_SINCE = {"seed": 1, "method": 1}
+RECORD_FIELDS_SINCE = {
+    "seed": 1,
+    "method": 1,
+    "constrained": 2,
+    "active_mask": 2,
+    "binding_mask": 2,
+}
 
 # Held-out error channels: max over normalised time of |interpolated − direct| in physical
 # units, and |ΔT| for the duration.

@@ -46,6 +46,8 @@ class SolveStatus(IntEnum):
     OUTSIDE_WINDOW = 11
     NONFINITE = 12
     ERROR = 13
+    CONSTRAINED_INFEASIBLE = 14  # no plan meets the path limits (trajlib.solve_constrained)
+    CONSTRAINED_FAILED = 15  # the constrained solve did not finish
 
 
 @dataclass(frozen=True)
