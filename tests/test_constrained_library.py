@@ -27,10 +27,7 @@ def test_constrained_library_is_feasible_where_the_unconstrained_is_not(tmp_path
     assert np.all(u.records["constrained"] == 0)
     friction = 1 << tl.CONSTRAINT_NAMES.index("friction")
     active = (c.records["active_mask"] & friction) > 0
-    assert (
-        np.array_equal(active, u.records["margin_friction"] < 0)
-        or active.sum() >= (u.records["margin_friction"] < 0).sum()
-    )
+    assert np.all(active[u.records["margin_friction"] < 0])  # friction shaped those plans
     # A binding limit costs something, never less than the free optimum.
     assert np.all(c.records["cost"] >= u.records["cost"] * (1 - 1e-9))
     # Served from the constrained library: every cell feasible, the answers too.
