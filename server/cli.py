@@ -4,17 +4,34 @@ Scaling: the library is read-only and held in memory by every worker, so ``--wor
 scales up on one machine (each worker loads its own copy), and replicas behind any load
 balancer scale out; no state is shared between requests.
 
-Exit codes: 0 after a clean shutdown, 3 for a usage error (one line on stderr).
+Signals (to this process, the supervisor when ``--workers`` > 1):
+
+- SIGTERM, SIGINT: stop accepting, let the requests in flight finish (at most
+  ``--drain-timeout`` s, default the ``drain_timeout`` setting), exit 0.
+- SIGHUP: every worker re-reads the library, validates it in full and swaps it in, or
+  refuses it and keeps serving the old one (:mod:`server.reload`). uvicorn's own SIGHUP
+  (a rolling restart of the workers) is replaced by this.
+
+Per run, a private control directory holds the reload pointer the workers watch and,
+with several workers, the Prometheus multiprocess files (``PROMETHEUS_MULTIPROC_DIR``,
+unless already set); it is removed at exit.
+
+Exit codes: 0 after a clean shutdown, 3 for a usage error (one line on stderr), 4 if the
+server could not start (e.g. the port is in use).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
+import tempfile
+from pathlib import Path
 
 EXIT_USAGE = 3
+EXIT_STARTUP = 4  # the server could not start (e.g. the port is taken)
 MAX_WORKERS = 64
 
 
@@ -26,6 +43,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="TCP port, 0 for any (default 8000)")
     p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes (default 1)")
+    p.add_argument(
+        "--drain-timeout",
+        type=float,
+        default=None,
+        help="on SIGTERM, longest wait for in-flight requests, s (default the "
+        "HOPPER_DRAIN_TIMEOUT setting, 10)",
+    )
+    p.add_argument(
+        "--access-log",
+        action="store_true",
+        help="one JSON line per request on stderr (or set HOPPER_ACCESS_LOG=1)",
+    )
     p.add_argument(
         "--log-level",
         default="warning",
@@ -48,6 +77,36 @@ def _check(args: argparse.Namespace) -> None:
         raise _Usage(f"--workers must lie in [1, {MAX_WORKERS}], but got {args.workers}")
     if args.workers > 1 and args.port == 0:
         raise _Usage("--port 0 (any port) needs --workers 1: the workers must share one port")
+    if args.drain_timeout is not None and not 0 < args.drain_timeout <= 600:
+        raise _Usage(f"--drain-timeout must lie in (0, 600] s, but got {args.drain_timeout}")
+
+
+def _control_dir() -> Path:
+    """A fresh private directory of this run (the reload pointer, metrics files)."""
+    return Path(tempfile.mkdtemp(prefix="hopper-serve-"))
+
+
+def _supervisor(uvicorn, control: Path):
+    """uvicorn's worker supervisor, with SIGHUP as a library reload of every worker."""
+    from uvicorn.supervisors import Multiprocess
+
+    from .reload import trigger
+
+    class Supervisor(Multiprocess):
+        def handle_hup(self) -> None:
+            trigger(control)
+
+        def keep_subprocess_alive(self) -> None:
+            before = {p.pid for p in self.processes}
+            super().keep_subprocess_alive()
+            gone = before - {p.pid for p in self.processes}
+            if gone and "PROMETHEUS_MULTIPROC_DIR" in os.environ:
+                from prometheus_client import multiprocess
+
+                for pid in gone:  # a dead worker's live gauges leave /metrics
+                    multiprocess.mark_process_dead(pid)
+
+    return Supervisor
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,21 +127,56 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
-    os.environ["HOPPER_LIBRARY"] = os.path.abspath(args.library)
+    library = os.path.abspath(args.library)
+    os.environ["HOPPER_LIBRARY"] = library
+    if args.access_log:
+        os.environ["HOPPER_ACCESS_LOG"] = "1"
+    try:
+        from pydantic import ValidationError
+
+        from .settings import ServiceSettings
+
+        drain = args.drain_timeout or ServiceSettings().drain_timeout
+    except ValidationError as exc:  # a bad HOPPER_* variable: say which, in one line
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        print(f"hopper-serve: error: HOPPER_{where.upper()}: {first['msg']}", file=sys.stderr)
+        return EXIT_USAGE
+    control = _control_dir()
+    try:
+        return _run(uvicorn, args, library, control, drain)
+    finally:
+        shutil.rmtree(control, ignore_errors=True)
+
+
+def _run(uvicorn, args: argparse.Namespace, library: str, control: Path, drain: float) -> int:
+    from .reload import trigger, write_pointer
+
+    os.environ["HOPPER_CONTROL_DIR"] = str(control)
+    write_pointer(control, library)
+    if args.workers > 1 and "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
+        (control / "metrics").mkdir()
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(control / "metrics")
     # uvicorn drains on SIGTERM/SIGINT, then re-raises the signal to the handler that was
     # installed before it: make that one return, so a clean shutdown exits 0.
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: None)
-    uvicorn.run(
+    signal.signal(signal.SIGHUP, lambda *_: trigger(control))
+    config = uvicorn.Config(
         "server.app:app_from_env",
         factory=True,
         host=args.host,
         port=args.port,
         workers=args.workers,
         log_level=args.log_level,
-        timeout_graceful_shutdown=10,
+        timeout_graceful_shutdown=drain,
     )
-    return 0
+    if args.workers > 1:
+        _supervisor(uvicorn, control)(config, sockets=[config.bind_socket()]).run()
+        return 0
+    server = uvicorn.Server(config)
+    server.run()
+    return 0 if server.started else EXIT_STARTUP
 
 
 if __name__ == "__main__":

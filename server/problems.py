@@ -21,7 +21,14 @@ from starlette.responses import Response
 import trajlib as tl
 from client.protocol import PROBLEM_JSON, PROBLEMS, problem_type
 
-__all__ = ["ProblemError", "problem_response", "install_handlers", "DOMAIN_PROBLEMS"]
+__all__ = [
+    "ProblemError",
+    "problem_response",
+    "install_handlers",
+    "DOMAIN_PROBLEMS",
+    "ADMIN_PROBLEMS",
+    "overloaded_response",
+]
 
 log = logging.getLogger("hopper.service")
 MAX_ECHO_CHARS = 80  # longest value repr echoed back in a problem
@@ -37,14 +44,20 @@ DOMAIN_PROBLEMS: tuple[tuple[type[Exception], str], ...] = (
     (tl.ExtrapolationError, "invalid-parameter"),
 )
 _STATUS_SLUGS = {404: "not-found", 405: "method-not-allowed", 413: "body-too-large"}
+# Problems of the admin endpoint only (no client of client.http calls it), same format.
+ADMIN_PROBLEMS: dict[str, tuple[int, str]] = {
+    "unauthorized": (401, "A valid admin bearer token is required"),
+    "reload-refused": (409, "The library offered for reload was refused"),
+}
+_ALL_PROBLEMS = {**PROBLEMS, **ADMIN_PROBLEMS}
 
 
 class ProblemError(Exception):
     """Raised by the service layer to answer with a problem document."""
 
-    def __init__(self, slug: str, detail: str, **extra: Any):
+    def __init__(self, slug: str, detail: str, headers: dict | None = None, **extra: Any):
         super().__init__(detail)
-        self.slug, self.detail, self.extra = slug, detail, extra
+        self.slug, self.detail, self.headers, self.extra = slug, detail, headers, extra
 
 
 def safe_value(value: Any) -> Any:
@@ -63,8 +76,9 @@ def problem_response(
     slug: str, detail: str, instance: str | None = None, headers=None, **extra
 ) -> Response:
     """A problem+json response of type ``slug``."""
-    status, title = PROBLEMS[slug]
-    body = {"type": problem_type(slug), "title": title, "status": status, "detail": detail}
+    status, title = _ALL_PROBLEMS[slug]
+    kind = problem_type(slug) if slug in PROBLEMS else f"/problems/{slug}"
+    body = {"type": kind, "title": title, "status": status, "detail": detail}
     if instance is not None:
         body["instance"] = instance
     for k, v in extra.items():
@@ -75,6 +89,13 @@ def problem_response(
         status_code=status,
         media_type=PROBLEM_JSON,
         headers=headers,
+    )
+
+
+def overloaded_response(detail: str, instance: str | None, retry_after: int) -> Response:
+    """A 503 overloaded problem with its Retry-After (s)."""
+    return problem_response(
+        "overloaded", detail, instance, headers={"Retry-After": str(int(retry_after))}
     )
 
 
@@ -149,7 +170,9 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(ProblemError)
     async def _problem(request: Request, exc: ProblemError) -> Response:
-        return problem_response(exc.slug, exc.detail, request.url.path, **exc.extra)
+        return problem_response(
+            exc.slug, exc.detail, request.url.path, headers=exc.headers, **exc.extra
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> Response:

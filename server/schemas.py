@@ -316,6 +316,10 @@ def build_schemas(axes: list[AxisBounds], *, max_batch: int, max_samples: int) -
     FlightAnswer = create_model(
         "FlightAnswer",
         source=(Literal["closed-form"], ...),
+        checksum=(
+            str,
+            Field(description="SHA-256 of the library whose hopper parameters were used"),
+        ),
         units=(dict[str, str], ...),
         duration=(float, Field(description="flight time, s")),
         gamma_d=(float, Field(description="touchdown angle, rad")),

@@ -195,6 +195,7 @@ def flight(lib: LoadedLibrary, q) -> bytes:
     return encode(
         {
             "source": "closed-form",
+            "checksum": lib.checksum,
             "units": _units(names),
             "duration": float(plan.duration),
             "gamma_d": float(gamma_d),

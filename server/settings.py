@@ -5,7 +5,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["ServiceSettings", "get_settings"]
@@ -34,6 +34,34 @@ class ServiceSettings(BaseSettings):
     )
     min_converged: float = Field(
         0.9, ge=0, le=1, description="fraction of converged entries a library needs to serve"
+    )
+    max_concurrency: int = Field(
+        128,
+        ge=1,
+        le=100_000,
+        description="requests handled at once per worker; past it, 503 overloaded at once",
+    )
+    retry_after: int = Field(1, ge=0, le=3600, description="Retry-After of a 503 overloaded, s")
+    drain_timeout: float = Field(
+        10.0, gt=0, le=600, description="on SIGTERM, longest wait for in-flight requests, s"
+    )
+    admin_token: SecretStr | None = Field(
+        None,
+        min_length=16,
+        description="bearer token of POST /admin/reload; unset, the endpoint does not exist",
+    )
+    control_dir: Path | None = Field(
+        None,
+        description="directory of the reload pointer file the workers watch (set by "
+        "hopper-serve); unset, reloads reach this process only",
+    )
+    reload_poll: float = Field(
+        0.25, gt=0, le=60, description="how often a worker looks at the reload pointer, s"
+    )
+    access_log: bool = Field(
+        False,
+        description="one JSON line per request on stderr (stderr must be read: lines "
+        "are dropped, not waited for, when it falls behind)",
     )
 
 

@@ -1,25 +1,41 @@
-"""The library a service process serves: read and validated once, then held in memory.
+"""The library a service process serves: read and validated in full, then held in memory.
 
 A :class:`LoadedLibrary` is immutable; the service holds one at a time (or none, with
 the reason, when the file is missing, corrupt or of another schema version). Requests
 never touch the HDF5 file.
+
+Invariants:
+
+- A library is served only after it passed :func:`trajlib.validate_library` and was read
+  completely. Validation, reading and hashing all go through one open file descriptor,
+  so a file renamed over the path meanwhile (the way libraries are published) cannot
+  slip in unvalidated.
+- A reload (:meth:`LibraryHolder.reload`) builds the new :class:`LoadedLibrary` beside
+  the old one and then swaps it in with one attribute store; a request that took
+  ``holder.current`` once keeps the library it took until it finishes. Memory therefore
+  holds two libraries during a swap. One reload runs at a time per process.
+- A library that fails is refused with its reason, and the old one keeps serving.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO, Literal
 
 import numpy as np
 
 import trajlib as tl
 
-__all__ = ["LoadedLibrary", "LibraryHolder", "load_library"]
+__all__ = ["LoadedLibrary", "LibraryHolder", "ReloadOutcome", "load_library"]
 
 log = logging.getLogger("hopper.service")
 _HASH_CHUNK = 1 << 20  # bytes per read while hashing the file
+_PROC_FD = Path("/proc/self/fd")  # Linux: a path to an open descriptor's own inode
 
 
 @dataclass(frozen=True)
@@ -37,19 +53,71 @@ class LoadedLibrary:
         return self.library.axes
 
 
+@dataclass(frozen=True)
+class ReloadOutcome:
+    """What a reload did: ``swapped``, ``unchanged`` (same checksum) or ``refused``."""
+
+    outcome: Literal["swapped", "unchanged", "refused"]
+    path: Path
+    checksum: str | None  # of the library served after the reload (None: none served)
+    previous: str | None  # of the library served before it
+    reason: str = ""  # why a library was refused
+
+
 @dataclass
 class LibraryHolder:
     """What a process serves now: a library, or the reason it has none."""
 
     current: LoadedLibrary | None = None
     reason: str = "no library configured (set HOPPER_LIBRARY or pass LIBRARY to hopper-serve)"
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def reload(
+        self,
+        path: str | Path,
+        *,
+        min_converged: float = 0.9,
+        compatible: Callable[[LoadedLibrary], str | None] = lambda _: None,
+    ) -> ReloadOutcome:
+        """Validate and read ``path`` in full, then swap it in; blocking (run it in a thread).
+
+        Parameters
+        ----------
+        path : path-like
+        min_converged : float
+            As in :func:`load_library`.
+        compatible : callable
+            Given the loaded candidate, the reason it cannot be served by this process
+            (e.g. other axes than the request schema's), or None.
+
+        Returns
+        -------
+        ReloadOutcome
+            Never raises for a bad library: a refusal carries its reason, and the
+            library served before keeps serving.
+        """
+        path = Path(path)
+        with self._lock:
+            previous = self.current.checksum if self.current is not None else None
+            try:
+                new = load_library(path, min_converged=min_converged)
+            except (OSError, tl.TrajlibError) as exc:
+                reason = f"{type(exc).__name__}: {exc}"
+                return ReloadOutcome("refused", path, previous, previous, reason)
+            if new.checksum == previous:
+                return ReloadOutcome("unchanged", path, previous, previous)
+            reason = compatible(new)
+            if reason is not None:
+                return ReloadOutcome("refused", path, previous, previous, reason)
+            self.current = new  # one store: a request sees the old library or the new one
+            return ReloadOutcome("swapped", path, new.checksum, previous)
 
 
-def _sha256(path: Path) -> str:
+def _sha256(f: BinaryIO) -> str:
     h = hashlib.sha256()
-    with path.open("rb") as f:
-        while chunk := f.read(_HASH_CHUNK):
-            h.update(chunk)
+    f.seek(0)
+    while chunk := f.read(_HASH_CHUNK):
+        h.update(chunk)
     return h.hexdigest()
 
 
@@ -115,15 +183,19 @@ def load_library(path: str | Path, *, min_converged: float = 0.9) -> LoadedLibra
         lists the problems).
     """
     path = Path(path)
-    report = tl.validate_library(path, min_converged=min_converged)
-    if not report.ok:
-        if not path.exists():
-            raise FileNotFoundError(f"no library at {str(path)!r}")
-        raise tl.LibraryFormatError(
-            f"{str(path)!r} failed validation: " + "; ".join(report.problems)
-        )
-    lib = tl.read_library(path)
-    checksum = _sha256(path)
+    try:
+        pinned = path.open("rb")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no library at {str(path)!r}") from None
+    with pinned:
+        # Every read below goes to the inode opened here, whatever is renamed over `path`.
+        src = _PROC_FD / str(pinned.fileno()) if _PROC_FD.is_dir() else path
+        report = tl.validate_library(src, min_converged=min_converged)
+        if not report.ok:
+            problems = "; ".join(report.problems).replace(str(src), str(path))
+            raise tl.LibraryFormatError(f"{str(path)!r} failed validation: {problems}")
+        lib = tl.read_library(src)
+        checksum = _sha256(pinned)
     loaded = LoadedLibrary(
         path=path,
         checksum=checksum,

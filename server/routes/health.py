@@ -1,4 +1,4 @@
-"""Liveness and readiness."""
+"""Liveness, readiness and the Prometheus metrics."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ from fastapi import APIRouter
 from starlette.responses import Response
 
 from ..deps import HolderDep
+from ..metrics import metrics_response
 from ..problems import problem_response
 from ..schemas import Health, Problem
 from ..service import encode
@@ -31,3 +32,9 @@ async def readyz(holder: HolderDep) -> Response:
         encode({"status": "ready", "checksum": holder.current.checksum}),
         media_type="application/json",
     )
+
+
+@router.get("/metrics", include_in_schema=False)
+async def prometheus_metrics() -> Response:
+    """Prometheus text format, every worker's samples (see server.metrics)."""
+    return metrics_response()

@@ -11,10 +11,10 @@ from starlette.responses import Response
 
 import trajlib as tl
 
-from .. import service
+from .. import metrics, service
 from ..deps import LibraryDep, SettingsDep
+from ..problems import ProblemError
 from ..schemas import Problem, Schemas
-from .library import NOT_READY
 
 ERRORS = {
     413: {"model": Problem, "description": "body-too-large"},
@@ -23,8 +23,33 @@ ERRORS = {
         "description": "invalid-request, invalid-parameter, outside-grid, unconverged-cell, "
         "infeasible or solve-failed (see `type`)",
     },
-    **NOT_READY,
+    503: {
+        "model": Problem,
+        "description": "not-ready, or overloaded (Retry-After): the request limit, or every "
+        "online-solve slot busy",
+    },
 }
+
+
+async def _solve_online(request: Request, lib, q, settings):
+    """An online solve in a worker thread, or 503 overloaded at once if every slot is busy.
+
+    Solves run under their own limiter (``online_concurrency`` threads), not anyio's
+    default one, and never wait for a slot: a queue of solves would hold requests, and
+    their connections, for up to ``online_time_limit`` each.
+    """
+    limiter: anyio.CapacityLimiter = request.app.state.online_limiter
+    if limiter.available_tokens < 1:
+        metrics.OVERLOADED.labels(request.url.path, "online").inc()
+        raise ProblemError(
+            "overloaded",
+            f"all {settings.online_concurrency} online-solve slots are busy; "
+            f"retry after {settings.retry_after} s",
+            headers={"Retry-After": str(settings.retry_after)},
+        )
+    return await anyio.to_thread.run_sync(
+        service.stance_online, lib, q, settings.online_time_limit, limiter=limiter
+    )
 
 
 def stance_router(schemas: Schemas) -> APIRouter:
@@ -44,10 +69,7 @@ def stance_router(schemas: Schemas) -> APIRouter:
         except tl.LookupFailed as exc:
             if not (q.solve_online and service.online_fallback_allowed(exc, q.require_feasible)):
                 raise
-            limiter = request.app.state.online_limiter
-            a = await anyio.to_thread.run_sync(
-                service.stance_online, lib, q, settings.online_time_limit, limiter=limiter
-            )
+            a = await _solve_online(request, lib, q, settings)
         body = service.stance_answer_body(lib, a, q.include_nodes)
         return Response(service.encode(body), media_type="application/json")
 
@@ -63,13 +85,7 @@ def stance_router(schemas: Schemas) -> APIRouter:
     async def stance_solve(
         q: StanceSolveQuery, lib: LibraryDep, settings: SettingsDep, request: Request
     ):  # type: ignore[valid-type]
-        a = await anyio.to_thread.run_sync(
-            service.stance_online,
-            lib,
-            q,
-            settings.online_time_limit,
-            limiter=request.app.state.online_limiter,
-        )
+        a = await _solve_online(request, lib, q, settings)
         body = service.stance_answer_body(lib, a, q.include_nodes)
         return Response(service.encode(body), media_type="application/json")
 
