@@ -86,15 +86,35 @@ def _control_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix="hopper-serve-"))
 
 
-def _supervisor(uvicorn, control: Path):
-    """uvicorn's worker supervisor, with SIGHUP as a library reload of every worker."""
-    from uvicorn.supervisors import Multiprocess
+def _supervisor(control: Path):
+    """uvicorn's worker supervisor: draining workers, and SIGHUP as a library reload."""
+    from uvicorn.supervisors import multiprocess as uvicorn_multiprocess
 
+    from .drain import DrainProcess
     from .reload import trigger
 
-    class Supervisor(Multiprocess):
+    # The supervisor builds its workers by this module-level name (at start, on respawn
+    # and on SIGTTIN); this is the hopper-serve supervisor process only.
+    uvicorn_multiprocess.Process = DrainProcess
+
+    class Supervisor(uvicorn_multiprocess.Multiprocess):
         def handle_hup(self) -> None:
             trigger(control)
+
+        def handle_term(self) -> None:
+            self._stop_listening()
+            super().handle_term()
+
+        def handle_int(self) -> None:
+            self._stop_listening()
+            super().handle_int()
+
+        def _stop_listening(self) -> None:
+            # The supervisor's own copy of the listening socket would keep it open after
+            # every draining worker closed theirs: new connections would then queue in
+            # its backlog, unanswered, and be reset at exit. Closed, they are refused.
+            for sock in self.sockets:
+                sock.close()
 
         def keep_subprocess_alive(self) -> None:
             before = {p.pid for p in self.processes}
@@ -150,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(uvicorn, args: argparse.Namespace, library: str, control: Path, drain: float) -> int:
+    from .drain import DrainServer, drain_split
     from .reload import trigger, write_pointer
 
     os.environ["HOPPER_CONTROL_DIR"] = str(control)
@@ -169,12 +190,12 @@ def _run(uvicorn, args: argparse.Namespace, library: str, control: Path, drain: 
         port=args.port,
         workers=args.workers,
         log_level=args.log_level,
-        timeout_graceful_shutdown=drain,
+        timeout_graceful_shutdown=drain_split(drain)[1],
     )
     if args.workers > 1:
-        _supervisor(uvicorn, control)(config, sockets=[config.bind_socket()]).run()
+        _supervisor(control)(config, sockets=[config.bind_socket()]).run()
         return 0
-    server = uvicorn.Server(config)
+    server = DrainServer(config)
     server.run()
     return 0 if server.started else EXIT_STARTUP
 

@@ -5,7 +5,8 @@ histogram and (for a 4xx or 5xx) the error counter of its endpoint (:mod:`.metri
 and one line of JSON on the ``hopper.access`` logger: time, worker pid, method, path,
 endpoint, status, duration, bytes sent and the checksum of the library that answered.
 Never a payload: neither the request body nor the answer is logged. The answering
-library's checksum is also sent as the ``X-Library-Checksum`` header.
+library's checksum is also sent as the ``X-Library-Checksum`` header, and while the
+process drains (:mod:`server.drain`) every answer carries ``Connection: close``.
 
 The middleware is the outermost one, so the 503s of the concurrency limit and the 413s
 of the body limit are counted too.
@@ -26,12 +27,14 @@ import orjson
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from . import metrics
+from .drain import DRAINING
 
 __all__ = ["Observe", "CHECKSUM_KEY", "CHECKSUM_HEADER", "configure_logging"]
 
 access_log = logging.getLogger("hopper.access")
 CHECKSUM_KEY = "hopper.checksum"  # scope key the library dependency fills in
 CHECKSUM_HEADER = b"x-library-checksum"
+_CLOSE = (b"connection", b"close")
 _MS = 1e3
 MAX_LOGGED_PATH = 200  # characters of the request path in a log line
 LOG_QUEUE_LINES = 10_000  # access-log lines waiting for stderr before lines are dropped
@@ -126,10 +129,11 @@ class Observe:
             if message["type"] == "http.response.start":
                 status = message["status"]
                 checksum = scope.get(CHECKSUM_KEY)
-                if checksum is not None:
-                    headers = list(message.get("headers", ()))
-                    headers.append((CHECKSUM_HEADER, checksum.encode()))
-                    message = {**message, "headers": headers}
+                extra = [] if checksum is None else [(CHECKSUM_HEADER, checksum.encode())]
+                if DRAINING.is_set():  # shutting down: close after this answer (server.drain)
+                    extra.append(_CLOSE)
+                if extra:
+                    message = {**message, "headers": [*message.get("headers", ()), *extra]}
             elif message["type"] == "http.response.body":
                 sent += len(message.get("body", b""))
             await send(message)

@@ -6,6 +6,7 @@ from fastapi import APIRouter
 from starlette.responses import Response
 
 from ..deps import HolderDep
+from ..drain import DRAINING
 from ..metrics import metrics_response
 from ..problems import problem_response
 from ..schemas import Health, Problem
@@ -26,6 +27,8 @@ async def livez() -> Response:
     responses={503: {"model": Problem, "description": "no valid library; `detail` says why"}},
 )
 async def readyz(holder: HolderDep) -> Response:
+    if DRAINING.is_set():
+        return problem_response("not-ready", "shutting down: draining requests", "/readyz")
     if holder.current is None:
         return problem_response("not-ready", holder.reason, "/readyz")
     return Response(
