@@ -425,12 +425,23 @@ def run_wrk(
             env["WRK_BODY_FILE"] = str(Path(tmp) / "body.json")
         if requests is not None:
             env["WRK_PER_THREAD"] = str(-(-requests // threads))
+            env["WRK_DONE_DIR"] = tmp
         cmd = ["wrk", "-t", str(threads), "-c", str(connections), "-d", f"{duration:g}s"]
         cmd += ["--timeout", "10s", "-s", str(LUA), url + path]
-        out = subprocess.run(
-            cmd, env=env, capture_output=True, text=True, timeout=duration + 60, check=True
+        proc = subprocess.Popen(
+            cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-    line = next(x for x in out.stdout.splitlines() if x.startswith("WRK_JSON "))
+        if requests is not None:  # every thread reached its cap: stop wrk's wait for -d
+            deadline = time.monotonic() + duration
+            while proc.poll() is None and time.monotonic() < deadline:
+                if len(list(Path(tmp).glob("thread-*"))) == threads:
+                    proc.send_signal(signal.SIGINT)
+                    break
+                time.sleep(0.05)
+        stdout, stderr = proc.communicate(timeout=duration + 60)
+        if proc.returncode != 0:
+            raise RuntimeError(f"wrk exited with {proc.returncode}: {stderr.strip()}")
+    line = next(x for x in stdout.splitlines() if x.startswith("WRK_JSON "))
     raw = json.loads(line[len("WRK_JSON ") :])
     lat = raw["latency_us"]
     seconds = raw["duration_us"] / 1e6

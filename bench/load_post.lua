@@ -5,6 +5,8 @@
 --   WRK_BODY_FILE       file holding the JSON body of a POST
 --   WRK_PER_THREAD      stop each thread after this many responses (default: no cap;
 --                       wrk's -d bounds the run in time either way)
+--   WRK_DONE_DIR        with a cap: each thread that reached it creates a file here
+--                       (wrk itself waits out -d; the caller then stops it with SIGINT)
 -- done() prints one line "WRK_JSON {...}": requests, duration (us), errors, and the
 -- latency percentiles (us) of every response.
 
@@ -17,6 +19,13 @@ if body_file then
   f:close()
 end
 local per_thread = tonumber(os.getenv("WRK_PER_THREAD") or "")
+local done_dir = os.getenv("WRK_DONE_DIR")
+local threads = 0
+
+function setup(thread)
+  thread:set("id", threads)
+  threads = threads + 1
+end
 
 wrk.method = method
 wrk.body = body
@@ -27,7 +36,11 @@ local answered = 0
 if per_thread then
   function response(status, headers, resp_body)
     answered = answered + 1
-    if answered >= per_thread then
+    if answered == per_thread then
+      if done_dir then
+        local f = io.open(done_dir .. "/thread-" .. tostring(id), "w")
+        if f then f:close() end
+      end
       wrk.thread:stop()
     end
   end
