@@ -1,4 +1,4 @@
-"""The service under load and faults: soak, sweep, SIGTERM, reload, overload, memory.
+"""The service under load and faults: soak, sweep, SIGTERM, reload, overload, online, memory.
 
 Every scenario drives a real ``hopper-serve`` subprocess on 127.0.0.1 (its stderr to a
 log file, which is read), with wrk (Debian package ``wrk``; script ``load_post.lua``) for
@@ -11,7 +11,7 @@ Usage::
 
     python bench/bench_load.py soak     [--requests 100000] [--connections 64]
     python bench/bench_load.py sweep    [--workers 1 2] [--repeats 3] [--plot docs/...png]
-    python bench/bench_load.py sigterm | reload | overload
+    python bench/bench_load.py sigterm | reload | overload | online
     python bench/bench_load.py memory   --library out/library/large.h5
     python bench/bench_load.py all      [--json out/bench/load.json]
 
@@ -510,7 +510,7 @@ def sweep(
     return rows
 
 
-def plot_sweep(rows: list[dict], out: Path) -> None:
+def plot_sweep(rows: list[dict], out: Path, note: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -557,7 +557,7 @@ def plot_sweep(rows: list[dict], out: Path) -> None:
     ax_t.set_ylabel("throughput, requests/s")
     ax_l.legend(fontsize=7)
     ax_t.legend(fontsize=7)
-    fig.suptitle("hopper-serve under wrk: /v1/stance (40 KB answers) on 2 cores")
+    fig.suptitle(f"hopper-serve under wrk: /v1/stance (40 KB answers) on 2 cores{note}")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
@@ -763,13 +763,14 @@ class SlowBodies:
 
 
 def overload(library: Path, *, limit: int = 8, probes: int = 200) -> dict:
-    """Fill the concurrency limit; time the 503s; release; recovery."""
+    """Fill the concurrency limit; time the 503s (1 connection, and 32 with wrk); recovery."""
     with Service(library, env={"HOPPER_MAX_CONCURRENCY": str(limit)}) as svc:
         base = drive(svc.url, connections=1, total=probes)
         held = SlowBodies(svc.url, limit)
         time.sleep(0.2)
         over = drive(svc.url, connections=1, total=probes)
-        over_many = drive(svc.url, connections=32, total=probes * 5)
+        # Many connections at once: wrk, since one Python client would time itself.
+        over_many = run_wrk(svc.url, connections=32, duration=3) if shutil.which("wrk") else None
         with httpx.Client(base_url=svc.url) as c:
             r = c.post("/v1/stance", content=STANCE, headers={"content-type": "application/json"})
             sample = {
@@ -786,12 +787,38 @@ def overload(library: Path, *, limit: int = 8, probes: int = 200) -> dict:
         "limit": limit,
         "baseline_200": base.summary(),
         "over_limit_1_conn": over.summary(503),
-        "over_limit_32_conn": over_many.summary(503),
+        "over_limit_32_conn_wrk": over_many,  # every answer a 503: errors.status
         "sample_503": sample,
         "held_requests_statuses": dict(Counter(held_statuses)),
         "recovered": recovered.summary(),
         "overloaded_total_metric": overloaded_metric,
         "exit_code": code,
+    }
+
+
+def online_beside_library(library: Path, *, connections: int = 8, duration: float = 4.0) -> dict:
+    """Library answers (wrk) alone, then beside a client that keeps every online slot busy."""
+    with Service(library) as svc:
+        run_wrk(svc.url, connections=connections, duration=2)  # warm-up
+        alone = run_wrk(svc.url, connections=connections, duration=duration)
+        thread, solves, stop = drive_in_thread(
+            svc.url,
+            path="/v1/stance/solve",
+            connections=2,
+            total=10**6,
+            time_limit=duration + 30,
+        )
+        time.sleep(0.5)
+        beside = run_wrk(svc.url, connections=connections, duration=duration)
+        stop.set()
+        thread.join()
+        svc.stop()
+    return {
+        "library_alone": alone,
+        "library_beside_online": beside,
+        "p50_ratio": beside["p50_ms"] / alone["p50_ms"],
+        "online": solves.summary(),
+        "online_503": solves.summary(503),
     }
 
 
@@ -835,7 +862,8 @@ def memory(library: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
-        "scenario", choices=("soak", "sweep", "sigterm", "reload", "overload", "memory", "all")
+        "scenario",
+        choices=("soak", "sweep", "sigterm", "reload", "overload", "online", "memory", "all"),
     )
     ap.add_argument("--library", type=Path, default=DEFAULT_LIBRARY)
     ap.add_argument("--requests", type=int, default=100_000)
@@ -869,13 +897,16 @@ def main(argv: list[str] | None = None) -> int:
     if "overload" in todo:
         out["overload"] = overload(lib)
         print(json.dumps({"overload": out["overload"]}), flush=True)
+    if "online" in todo:
+        out["online"] = online_beside_library(lib)
+        print(json.dumps({"online": out["online"]}), flush=True)
     if "memory" in todo:
         out["memory"] = memory(lib)
         print(json.dumps({"memory": out["memory"]}), flush=True)
     if "sweep" in todo:
         rows = sweep(lib, args.workers, args.sweep_connections, args.duration, args.repeats)
         out["sweep"] = rows
-        plot_sweep(rows, args.plot)
+        plot_sweep(rows, args.plot, note=f" (load average {os.getloadavg()[0]:.1f} at the end)")
         print(f"plot: {args.plot}", flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

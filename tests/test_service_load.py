@@ -119,7 +119,10 @@ def test_overload_answers_503_at_once_and_recovers(tiny_library):
     r = bl.overload(tiny_library, limit=OVERLOAD_LIMIT, probes=50)
     assert r["baseline_200"]["statuses"] == {200: 50}
     over = r["over_limit_1_conn"]
-    assert over["statuses"] == {503: 50} and r["over_limit_32_conn"]["statuses"] == {503: 250}
+    assert over["statuses"] == {503: 50}
+    many = r["over_limit_32_conn_wrk"]
+    if many is not None:  # wrk installed: every answer a 503
+        assert many["requests"] > 0 and many["errors"]["status"] == many["requests"], many
     assert over["p50_ms"] < OVERLOAD_P50_MS, over
     assert r["sample_503"] == {
         "status": 503,
@@ -129,7 +132,9 @@ def test_overload_answers_503_at_once_and_recovers(tiny_library):
     }
     assert r["held_requests_statuses"] == {200: OVERLOAD_LIMIT}  # taken on, then answered
     assert r["recovered"]["statuses"] == {200: 50}
-    assert r["overloaded_total_metric"] == 50 + 250 + 1
+    counted = 50 + 1 + (many["requests"] if many else 0)
+    in_flight_at_wrk_stop = 32 if many else 0  # refused, but wrk stopped before reading
+    assert counted <= r["overloaded_total_metric"] <= counted + in_flight_at_wrk_stop
 
 
 # --- in-process ---------------------------------------------------------------------------
