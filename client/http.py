@@ -31,7 +31,8 @@ Exceptions::
         ├── SolveFailed (trajlib.OnlineSolveError)
         ├── InvalidParameter (trajlib.ParameterError)
         ├── InvalidRequest, BodyTooLarge, UnsupportedMediaType, NotFound,
-        └── MethodNotAllowed, NotReady, Overloaded, InternalError
+        ├── MethodNotAllowed, NotReady, Overloaded, InternalError
+        └── Unauthorized, ReloadRefused       (the admin endpoint)
 """
 
 from __future__ import annotations
@@ -176,6 +177,14 @@ class InternalError(ProblemError):
     pass
 
 
+class Unauthorized(ProblemError):
+    pass
+
+
+class ReloadRefused(ProblemError):
+    pass
+
+
 PROBLEM_EXCEPTIONS: dict[str, type[ProblemError]] = {
     "invalid-request": InvalidRequest,
     "invalid-parameter": InvalidParameter,
@@ -190,6 +199,8 @@ PROBLEM_EXCEPTIONS: dict[str, type[ProblemError]] = {
     "not-ready": NotReady,
     "overloaded": Overloaded,
     "internal": InternalError,
+    "unauthorized": Unauthorized,
+    "reload-refused": ReloadRefused,
 }
 assert set(PROBLEM_EXCEPTIONS) == set(PROBLEMS), "every problem type needs its exception"
 

@@ -40,6 +40,8 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "method-not-allowed": (405, "Method not allowed on this resource"),
     "not-ready": (503, "The service has no valid library loaded"),
     "overloaded": (503, "The service is at its concurrency limit"),
+    "unauthorized": (401, "A valid admin bearer token is required"),
+    "reload-refused": (409, "The library offered for reload was refused"),
     "internal": (500, "Internal error"),
 }
 

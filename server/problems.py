@@ -26,7 +26,6 @@ __all__ = [
     "problem_response",
     "install_handlers",
     "DOMAIN_PROBLEMS",
-    "ADMIN_PROBLEMS",
     "overloaded_response",
 ]
 
@@ -44,12 +43,6 @@ DOMAIN_PROBLEMS: tuple[tuple[type[Exception], str], ...] = (
     (tl.ExtrapolationError, "invalid-parameter"),
 )
 _STATUS_SLUGS = {404: "not-found", 405: "method-not-allowed", 413: "body-too-large"}
-# Problems of the admin endpoint only (no client of client.http calls it), same format.
-ADMIN_PROBLEMS: dict[str, tuple[int, str]] = {
-    "unauthorized": (401, "A valid admin bearer token is required"),
-    "reload-refused": (409, "The library offered for reload was refused"),
-}
-_ALL_PROBLEMS = {**PROBLEMS, **ADMIN_PROBLEMS}
 
 
 class ProblemError(Exception):
@@ -76,8 +69,8 @@ def problem_response(
     slug: str, detail: str, instance: str | None = None, headers=None, **extra
 ) -> Response:
     """A problem+json response of type ``slug``."""
-    status, title = _ALL_PROBLEMS[slug]
-    kind = problem_type(slug) if slug in PROBLEMS else f"/problems/{slug}"
+    status, title = PROBLEMS[slug]
+    kind = problem_type(slug)
     body = {"type": kind, "title": title, "status": status, "detail": detail}
     if instance is not None:
         body["instance"] = instance
