@@ -44,6 +44,8 @@ from trajlib import (
     summarize,
 )
 
+from .study import number_arg
+
 EXIT_OK = 0
 EXIT_RUN_FAILED = 1  # a run ended with a failure before its hops
 EXIT_USAGE = 2  # bad arguments (argparse uses 2 too)
@@ -189,15 +191,8 @@ def comparison_table(runs: dict) -> str:
     return "\n".join(lines)
 
 
-def _seed(text: str) -> int:
-    """argparse type of ``--seed``: a non-negative integer (numpy's generators need one)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
-    return value
+# argparse type of ``--seed``: a non-negative integer (numpy's generators need one)
+_seed = number_arg(int, 0)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -39,6 +39,14 @@ of leg and body about the hip, J_leg γ̇ + I_b ψ̇, by passing the leg's J_leg
 touchdown) or from (at liftoff) the body's ψ̇; docs/conventions.md gives the argument for
 the default and the drift of each.
 
+**Terrain** (:class:`Terrain`): the ground height is a piecewise-constant function of the
+horizontal position (0 everywhere by default). Flight positions are absolute; the stance
+state is relative to the foot, whose height is the ground's at ``x_foot``. Touchdown is
+the foot reaching the ground under it, y − l0 cos γ = h(x + l0 sin γ); at liftoff the
+CoM height is h(x_foot) + l cos γ; the sensors read absolute heights. A controller that
+assumes flat ground (all of them) therefore meets a step of h at touchdown: early for a
+step up, late for a step down (the model mismatch of ``hopper-study``).
+
 **Actuation** (:func:`actuate`, :class:`Actuation`): the plant applies what the actuators
 and the contact can deliver, not whatever is commanded. The hip torque saturates at
 ±τ_max; in stance F_act saturates so that the total leg force stays within ±F_max (the
@@ -49,6 +57,7 @@ no force and no torque (F = τ = 0, so N = T = 0) for that step.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -67,6 +76,7 @@ __all__ = [
     "LEG_MOMENTUM_MODELS",
     "ACTUATION_FLAGS",
     "ContactModel",
+    "Terrain",
     "Actuation",
     "actuate",
     "Guard",
@@ -132,6 +142,70 @@ class ContactModel:
             )
         object.__setattr__(self, "normal_on", on)
         object.__setattr__(self, "normal_off", off)
+
+
+# m: |ground height| allowed, far above the studied steps (±2 cm) and far below l0
+MAX_TERRAIN_HEIGHT = 0.1
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """Piecewise-constant ground height h(x).
+
+    Attributes
+    ----------
+    edges : tuple of float
+        Strictly increasing horizontal positions where the height changes, m.
+    heights : tuple of float
+        Ground height on each of the ``len(edges) + 1`` intervals, m:
+        ``heights[i]`` on [edges[i−1], edges[i]) (unbounded at both ends).
+    """
+
+    edges: tuple = ()
+    heights: tuple = (0.0,)
+
+    def __post_init__(self) -> None:
+        edges = tuple(float(e) for e in self.edges)
+        heights = tuple(float(h) for h in self.heights)
+        if not all(math.isfinite(v) for v in edges + heights):
+            raise ParameterError("terrain", (edges, heights), "must be finite")
+        if any(b <= a for a, b in zip(edges, edges[1:], strict=False)):
+            raise ParameterError("terrain.edges", edges, "must be strictly increasing")
+        if len(heights) != len(edges) + 1:
+            raise ParameterError(
+                "terrain.heights", len(heights), f"must have len(edges) + 1 = {len(edges) + 1}"
+            )
+        if any(abs(h) > MAX_TERRAIN_HEIGHT for h in heights):
+            raise ParameterError("terrain.heights", heights, f"must lie in ±{MAX_TERRAIN_HEIGHT} m")
+        object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "heights", heights)
+
+    @property
+    def flat(self) -> bool:
+        """Whether the ground is at 0 everywhere."""
+        return all(h == 0.0 for h in self.heights)
+
+    def height(self, x: float) -> float:
+        """Ground height at horizontal position ``x`` (m), m."""
+        return self.heights[bisect.bisect_right(self.edges, x)]
+
+    @classmethod
+    def steps(
+        cls, step: float, length: float, count: int, seed: int = 0, start: float | None = None
+    ) -> Terrain:
+        """Ground of ``count`` segments of ``length`` m, each at +``step`` or −``step`` m.
+
+        The sign of each segment is random (seeded). The ground is flat (0) before
+        ``start`` (default ``length``/2, so the first touchdown from the default apex
+        is on flat ground) and after the last segment. ``step`` = 0 is flat.
+        """
+        check_positive("terrain.length", length)
+        if int(count) < 1:
+            raise ParameterError("terrain.count", count, "must be >= 1")
+        x0 = 0.5 * length if start is None else float(start)
+        signs = np.random.default_rng(seed).choice((-1.0, 1.0), size=int(count))
+        edges = tuple(x0 + length * np.arange(int(count) + 1))
+        return cls(edges, (0.0, *(float(step) * signs), 0.0))
 
 
 @dataclass(frozen=True)
@@ -414,7 +488,33 @@ def liftoff_reset_body(x, params: HopperParams):
     return (*out[:7], x[5] - params.J_leg / params.I_b * x[3])
 
 
-def phase_table(params: HopperParams, contact: ContactModel | None = None) -> dict[str, Phase]:
+class _FootClearance:
+    """Foot height above the ground under it, y − l0 cos γ − h(x + l0 sin γ), m."""
+
+    def __init__(self, terrain: Terrain):
+        self.terrain = terrain
+
+    def __call__(self, x, u, params: HopperParams):
+        ground = self.terrain.height(x[0] + params.l0 * math.sin(x[4]))
+        return x[1] - params.l0 * math.cos(x[4]) - ground
+
+
+class _OnTerrain:
+    """A liftoff reset or a stance measurement with the foot's ground height added to y."""
+
+    def __init__(self, fn: Callable, terrain: Terrain, y_index: int):
+        self.fn, self.terrain, self.y_index = fn, terrain, y_index
+
+    def __call__(self, x, params: HopperParams):
+        out = self.fn(x, params)
+        i = self.y_index
+        y = out[i] + self.terrain.height(x[6])  # x[6]: the foot's x, in the stance layout
+        return type(out)((*out[:i], y, *out[i + 1 :]))
+
+
+def phase_table(
+    params: HopperParams, contact: ContactModel | None = None, terrain: Terrain | None = None
+) -> dict[str, Phase]:
     """The four phases with their dynamics, guards and resets.
 
     Parameters
@@ -422,6 +522,8 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
     params : HopperParams
         Sets the normal-force levels N_on, N_off (fractions of m·g).
     contact : ContactModel, optional
+    terrain : Terrain, optional
+        Default flat ground at 0 (the guards and resets of flat ground, unchanged).
     """
     contact = contact or ContactModel()
     mg = params.m * params.g
@@ -429,7 +531,12 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
         td_reset, lo_reset = touchdown_reset_body, liftoff_reset_body
     else:
         td_reset, lo_reset = touchdown_reset, liftoff_reset
-    touchdown = Guard("touchdown", foot_height, -1, "loading", td_reset)
+    clearance, measure_st = foot_height, measure_stance
+    if terrain is not None and not terrain.flat:
+        clearance = _FootClearance(terrain)
+        lo_reset = _OnTerrain(lo_reset, terrain, 1)  # flight y
+        measure_st = _OnTerrain(measure_stance, terrain, 1)  # measured y
+    touchdown = Guard("touchdown", clearance, -1, "loading", td_reset)
     full_leg = Guard("liftoff", leg_extension, +1, "ascent", lo_reset)
     return {
         "ascent": Phase(
@@ -455,7 +562,7 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
                 ),
                 full_leg,
             ),
-            measure_stance,
+            measure_st,
         ),
         "loaded": Phase(
             "loaded",
@@ -474,7 +581,7 @@ def phase_table(params: HopperParams, contact: ContactModel | None = None) -> di
                 ),
                 full_leg,
             ),
-            measure_stance,
+            measure_st,
         ),
     }
 

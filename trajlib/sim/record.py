@@ -15,6 +15,7 @@ from ..model.params import HopperParams
 from .phases import (
     FLIGHT_DIM,
     PHASE_CODES,
+    Terrain,
     stance_forces,
 )
 
@@ -150,6 +151,17 @@ class SimRecord:
             )
 
 
+def _ground(rec: SimRecord, x_foot: np.ndarray, stance: np.ndarray) -> np.ndarray | float:
+    """Ground height under the foot on stance rows (0 on flat ground), m."""
+    spec = rec.meta.get("config", {}).get("terrain")
+    if not spec:
+        return 0.0
+    terrain = Terrain(tuple(spec["edges"]), tuple(spec["heights"]))
+    if terrain.flat:
+        return 0.0
+    return np.where(stance, [terrain.height(x) for x in x_foot], 0.0)
+
+
 def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
     """Named channels per row, computed in one vectorised pass.
 
@@ -176,7 +188,7 @@ def record_channels(rec: SimRecord) -> dict[str, np.ndarray]:
     s, c = np.sin(gam), np.cos(gam)
     xf = np.where(st, S[6], np.nan)
     out["x"] = np.where(st, S[6] - l * s, S[0])
-    out["y"] = np.where(st, l * c, S[1])
+    out["y"] = np.where(st, l * c + _ground(rec, S[6], st), S[1])
     out["dx"] = np.where(st, -dl * s - l * dgam * c, S[2])
     out["dy"] = np.where(st, dl * c - l * dgam * s, S[3])
     out["l"], out["dl"] = l, dl

@@ -33,6 +33,7 @@ from .phases import (
     PHASE_CODES,
     Actuation,
     ContactModel,
+    Terrain,
     actuate,
     phase_table,
     stance_forces,
@@ -119,6 +120,8 @@ class SimConfig:
     contact : ContactModel
     actuation : Actuation
         Actuator saturation and the unilateral contact of the plant.
+    terrain : Terrain
+        Ground height (default flat at 0).
     """
 
     dt: float = DEFAULT_DT
@@ -127,6 +130,7 @@ class SimConfig:
     limits: FailureLimits = field(default_factory=FailureLimits)
     contact: ContactModel = field(default_factory=ContactModel)
     actuation: Actuation = field(default_factory=Actuation)
+    terrain: Terrain = field(default_factory=Terrain)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dt", check_positive("dt", self.dt))
@@ -358,7 +362,7 @@ def simulate(
 
         gait = gait or GaitTarget()
         initial = apex_state(gait.apex, gait.dx, nominal_touchdown(params, gait).gamma)
-    table = phase_table(params, config.contact)
+    table = phase_table(params, config.contact, config.terrain)
     src = NoiseSource(noise, seed, config.dt)
     dt, lim = config.dt, config.limits
     wall0 = time.perf_counter()
@@ -469,6 +473,7 @@ def simulate(
             "limits": asdict(lim),
             "contact": asdict(config.contact),
             "actuation": asdict(config.actuation),
+            "terrain": asdict(config.terrain),
         },
         "noise": noise.to_dict(),
         "seed": int(seed),

@@ -37,19 +37,12 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
-from ...model.boundary import StanceBoundary, TouchdownState, flat_state_at_contact, stance_boundary
+from ...model.boundary import TouchdownState
 from ...model.errors import ParameterError
 from ...model.params import GaitTarget, HopperParams, StanceCost, check_finite, check_positive
-from ...model.placement import apex_vertical_speed, flight_time
-from ...planning.bvp import (
-    SolverOptions,
-    StanceProblem,
-    StanceSolution,
-    closed_form_stance,
-    optimal_free_time,
-    solve_stance,
-)
+from ...planning.bvp import SolverOptions, StanceSolution, closed_form_stance
 from .base import Observation
+from .liftoff_shift import LiftoffShiftPlanner, first_safe_plan, guard_shifts
 from .tracking import (
     MIN_TOUCHDOWN_SINK_SPEED,
     PLAN_SAMPLES,
@@ -68,9 +61,6 @@ __all__ = [
     "PLAN_SAMPLES",
     "MIN_TOUCHDOWN_SINK_SPEED",
 ]
-
-_SECANT_ITERATIONS = 4  # of the liftoff-angle search
-_SECANT_STEP = 0.01  # rad, first trial shift of the liftoff angle
 
 
 @dataclass(frozen=True)
@@ -144,85 +134,35 @@ class BVPController(PlanTracker):
     ):
         super().__init__(params, gait, config or BVPControllerConfig())
         self._warm: StanceSolution | None = None
+        self._shifts = LiftoffShiftPlanner(self.p, self.gait, self.cfg, self.target_angle)
 
     # --- planning ---------------------------------------------------------------------
 
-    def _boundary(self, td: TouchdownState, shift: float) -> StanceBoundary:
-        b = stance_boundary(td, self.p, self.gait, self.cfg.convention)
-        if shift == 0.0:
-            return b
-        g_lo = -td.gamma + shift
-        dy_lo = float(apex_vertical_speed(self.gait.apex, self.p.l0 * math.cos(g_lo), self.p))
-        end = flat_state_at_contact(g_lo, self.gait.dx, dy_lo, self.p)
-        return StanceBoundary(b.start, end, b.convention)
-
-    def _predicted_psi(self, td: TouchdownState, obs: Observation, shift: float) -> float:
-        """Body angle at the next touchdown if the stance ends at −γ_td + shift, rad."""
-        p = self.p
-        b = self._boundary(td, shift)
-        T = self._closed_form_time(b)
-        ch = closed_form_stance(b, T, p, obs.dpsi).evaluate([T], ("psi", "dpsi"))
-        g_lo, dg_lo = b.end[1], b.end[3]
-        dy_lo = b.end[2] * math.cos(g_lo) - p.l0 * dg_lo * math.sin(g_lo)
-        g_next = self.target_angle(self.gait.dx)
-        T_f = float(flight_time(p.l0 * math.cos(g_lo), dy_lo, p.l0 * math.cos(g_next), p))
-        dpsi_lo = float(ch["dpsi"][0])
-        swing = -(p.J_leg / p.I_b) * (g_next - g_lo - dg_lo * T_f)
-        return obs.psi + float(ch["psi"][0]) + dpsi_lo * T_f + swing
-
-    def _closed_form_time(self, b: StanceBoundary) -> float:
-        if not self.cfg.free_time:
-            return self._fixed_time()
-        problem = StanceProblem(b, self.p, self.cfg.cost)
-        return optimal_free_time(b, problem.rho_t, problem.weights)
-
-    def _fixed_time(self) -> float:
-        from ...planning.bvp import nominal_stance_time
-
-        return self.cfg.stance_time or nominal_stance_time(self.p, self.gait)
-
-    def _liftoff_shift(self, td: TouchdownState, obs: Observation) -> float:
-        cfg = self.cfg
-        if cfg.attitude == "none" or cfg.convention != "consistent":
-            return 0.0
-        psi_now = obs.psi
-        goal = psi_now + cfg.attitude_gain * (cfg.psi_d - psi_now)
-        lim = cfg.max_liftoff_shift
-        a, fa = 0.0, self._predicted_psi(td, obs, 0.0) - goal
-        b = _SECANT_STEP
-        for _ in range(_SECANT_ITERATIONS):
-            fb = self._predicted_psi(td, obs, b) - goal
-            if fb == fa:
-                break
-            a, fa, b = b, fb, b - fb * (b - a) / (fb - fa)
-            b = min(max(b, -lim), lim)
-            if abs(fa) < 1e-9:
-                break
-        return float(b)
+    @property
+    def shifts(self) -> LiftoffShiftPlanner:
+        """The liftoff-angle search, boundaries and solves (shared with the library controller)."""
+        return self._shifts
 
     def plan_stance(self, obs: Observation) -> StancePlan:
         """Solve the stance from the measured touchdown, guarded (see the module docstring)."""
-        td = TouchdownState(obs.gamma, obs.dx, min(obs.dy, -MIN_TOUCHDOWN_SINK_SPEED))
-        shift = self._liftoff_shift(td, obs)
-        shifts = [shift]
-        if self.cfg.feasibility_guard and shift != 0.0:
-            shifts += [0.5 * shift, 0.0]
-        replans = -1
-        for shift in shifts:
-            replans += 1
-            sol, traj, fallback = self._solve(td, obs, shift)
-            safe = self.plan_is_safe(traj) if self.cfg.feasibility_guard else True
-            if safe:
-                break
+        td = self._shifts.touchdown(obs, MIN_TOUCHDOWN_SINK_SPEED)
+        shift = self._shifts.shift(td, obs)
+        guard = self.cfg.feasibility_guard
+        chosen = first_safe_plan(
+            guard_shifts(shift, guard),
+            lambda d: self._solve(td, obs, d),
+            (lambda r: self.plan_is_safe(r[1])) if guard else None,
+        )
+        sol, traj, fallback = chosen.plan
         if sol.success:
             self._warm = sol
         info = {
             "solve_ok": float(sol.success),
             "fallback": fallback,
-            "liftoff_shift": shift,
-            "replans": replans,
+            "liftoff_shift": chosen.shift,
+            "replans": chosen.replans,
             # NaN when the guard is off: the plan was not checked
-            "plan_feasible": float(safe) if self.cfg.feasibility_guard else math.nan,
+            "plan_feasible": float(chosen.safe) if guard else math.nan,
         }
         log = {
             "success": bool(sol.success),
@@ -235,14 +175,12 @@ class BVPController(PlanTracker):
 
     def _solve(self, td: TouchdownState, obs: Observation, shift: float):
         """Solve the stance from ``td`` ending at −γ_td + shift: (solution, plan, fallback)."""
-        b = self._boundary(td, shift)
-        T = None if self.cfg.free_time else self._fixed_time()
-        problem = StanceProblem(b, self.p, self.cfg.cost, T=T, dpsi0=obs.dpsi)
-        # solve_stance itself restarts from the closed-form seed when the warm start fails
-        sol = solve_stance(problem, self.cfg.solver, warm_start=self._warm)
+        sol = self._shifts.solve(td, obs, shift, self._warm)
         if sol.success:
             return sol, sol.trajectory, 0
-        return sol, closed_form_stance(b, self._closed_form_time(b), self.p, obs.dpsi), 1
+        b = self._shifts.boundary(td, shift)
+        T = self._shifts.closed_form_time(b)
+        return sol, closed_form_stance(b, T, self.p, obs.dpsi), 1
 
     def summary(self) -> dict:
         stance = [s for s in self.solves if s["kind"] == "stance"]
