@@ -12,10 +12,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	touch $(STAMP)
 
+# builds and validates out/library/default.h5 if missing, serves it, runs the three controllers
 demo: $(STAMP)
-	$(BIN)/hopper-library build default --out out/library/default.h5
-	$(BIN)/hopper-library validate out/library/default.h5
-	$(BIN)/hopper-demo --out out/demo
+	$(BIN)/hopper-demo --library out/library/default.h5 --out out/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .

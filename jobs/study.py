@@ -240,13 +240,14 @@ class RunResult:
 
 
 @cache
-def _library(path: str) -> tuple[tl.StanceLibrary, tl.StanceLookup]:
+def cached_library(path: str) -> tuple[tl.StanceLibrary, tl.StanceLookup]:
+    """The library at ``path`` and its lookup, read once per process."""
     lib = tl.read_library(path)
     return lib, tl.StanceLookup(lib)
 
 
 def _library_controller(spec: RunSpec, stack: contextlib.ExitStack) -> LibraryController:
-    lib, lookup = _library(spec.library)
+    lib, lookup = cached_library(spec.library)
     cfg = LibraryControllerConfig.from_library(lib, deadline=spec.deadline)
     gait = tl.GaitTarget(dx=lib.constants["gait_dx"], apex=lib.constants["gait_apex"])
     if spec.source == "local":
@@ -516,6 +517,16 @@ def serve(library: Path, ready_timeout: float = READY_TIMEOUT):
             proc.stderr.close()
 
 
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into ``SystemExit(143)``, so that ``finally`` blocks (the service's
+    stop, the pool's shutdown) run when the job itself is terminated."""
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 # --- statistics -----------------------------------------------------------------------
 
 
@@ -735,13 +746,15 @@ def plot_study(out: Path, groups: Sequence[dict], results) -> list[Path]:
 # --- CLI --------------------------------------------------------------------------------
 
 
-class _UsageError(Exception):
-    pass
+class UsageError(Exception):
+    """A bad command-line argument (printed on one line, exit 3)."""
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 3 (not argparse's usage block and 2)
-        raise _UsageError(message)
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but an error raises :class:`UsageError` instead of printing usage and exiting 2."""
+
+    def error(self, message: str):
+        raise UsageError(message)
 
 
 def _number_list(text: str, kind=float) -> tuple:
@@ -783,8 +796,8 @@ def _controllers(text: str) -> tuple[str, ...]:
     return names
 
 
-def _parser() -> _Parser:
-    p = _Parser(prog="hopper-study", description=__doc__.split("\n")[0])
+def _parser() -> OneLineParser:
+    p = OneLineParser(prog="hopper-study", description=__doc__.split("\n")[0])
     p.add_argument("--controllers", type=_controllers, default=CONTROLLERS, help="pd,bvp,library")
     p.add_argument("--levels", type=_number_list, default=DEFAULT_LEVELS, help="noise levels")
     p.add_argument("--seeds", type=_positive_int, default=DEFAULT_SEEDS, help="seeds per level")
@@ -897,13 +910,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         _check(args)
-    except (_UsageError, OptionError) as exc:
+    except (UsageError, OptionError) as exc:
         print(f"hopper-study: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_USAGE
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         if "library" in args.controllers:
-            _library(str(args.library))  # a damaged library fails here, before any run
+            cached_library(str(args.library))  # a damaged library fails here, before any run
     except OSError as exc:
         print(f"hopper-study: cannot write the output in {args.out}: {exc}", file=sys.stderr)
         return EXIT_IO
@@ -914,6 +927,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return EXIT_IO
     progress = not args.no_progress
+    exit_on_sigterm()
     try:
         with contextlib.ExitStack() as stack:
             url = None

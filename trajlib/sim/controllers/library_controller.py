@@ -138,17 +138,17 @@ class LibraryControllerConfig(BVPControllerConfig):
         ----------
         library : StanceLibrary
         **options
-            Any other field (e.g. ``deadline``).
+            Any other field (e.g. ``deadline``), or one of these to override.
         """
         spec = library.grid_spec
         fields = ("w_l", "w_gamma", "rho_u", "rho_t")
         cost = {k: spec["cost"][k] for k in fields if k in spec["cost"]}
-        return cls(
-            convention=library.convention,
-            cost=StanceCost(**cost),
-            solver=SolverOptions(**spec["solver"]),
-            **options,
-        )
+        own = {
+            "convention": library.convention,
+            "cost": StanceCost(**cost),
+            "solver": SolverOptions(**spec["solver"]),
+        }
+        return cls(**(own | options))
 
 
 def source_axis_names(source) -> tuple[str, ...]:
