@@ -395,6 +395,12 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, unit="run", desc="simulations", dynamic_ncols=True)
 
 
+def _default_sigterm() -> None:
+    # a forked worker inherits exit_on_sigterm's handler, whose SystemExit the pool would
+    # catch as a task's result, and keep working: a worker dies on SIGTERM
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _pool(specs: Sequence[RunSpec], workers: int) -> Iterator[tuple[RunSpec, RunResult]]:
     if workers <= 1:
         for s in specs:
@@ -402,10 +408,13 @@ def _pool(specs: Sequence[RunSpec], workers: int) -> Iterator[tuple[RunSpec, Run
         return
     # fork, as the library build: workers start at once with trajlib imported
     ctx = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_default_sigterm)
+    try:
         futures = {pool.submit(run_one, s): s for s in specs}
         for fut in as_completed(futures):
             yield futures.pop(fut), fut.result()
+    finally:  # on an error or SIGTERM, drop the queued runs instead of running them all
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _dask(specs: Sequence[RunSpec], address: str) -> Iterator[tuple[RunSpec, RunResult]]:
@@ -770,6 +779,8 @@ def _number_list(text: str, kind=float) -> tuple:
 def number_arg(kind: type, minimum: float, strict: bool = False):
     """argparse type: a finite ``kind`` (int or float) >= ``minimum`` (> with ``strict``)."""
     what = f"{'an integer' if kind is int else 'a number'} {'>' if strict else '>='} {minimum:g}"
+    if kind is int and minimum == 0 and not strict:
+        what = "a non-negative integer"
 
     def parse(text: str):
         try:

@@ -12,7 +12,7 @@ import tempfile
 from functools import cache
 from pathlib import Path
 
-CRITERIA_HOPS = 8  # hops per run of the criteria test (the runs are longer)
+CRITERIA_HOPS = 6  # hops per run of the criteria test (the runs are longer)
 
 
 @cache

@@ -473,7 +473,8 @@ def simulate(
             "limits": asdict(lim),
             "contact": asdict(config.contact),
             "actuation": asdict(config.actuation),
-            "terrain": asdict(config.terrain),
+            # lists, as JSON gives them back (the record's meta round-trips exactly)
+            "terrain": {k: list(v) for k, v in asdict(config.terrain).items()},
         },
         "noise": noise.to_dict(),
         "seed": int(seed),

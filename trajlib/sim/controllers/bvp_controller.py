@@ -13,7 +13,9 @@ body by −(J_leg/I_b)·Δγ every hop. Cancelling that with the augmented core 
 (see docs/simulator.md), so ψ is regulated through the liftoff angle: the stance plan
 ends at γ_lo = −γ_td + δ, with δ chosen (secant iterations on the closed-form ρ_u = 0
 plan, clipped to ±``max_liftoff_shift``) so that the predicted body angle at the next
-touchdown moves a fraction ``attitude_gain`` of the way to ψ_d.
+touchdown moves a fraction ``attitude_gain`` of the way to ψ_d. The search, the shifted
+boundary conditions and the solve live in :mod:`.liftoff_shift`, shared with the library
+controller.
 
 **Feasibility guard.** The shift is chosen on the cheap closed-form plan, and the free
 stance time follows the boundary conditions, so a large δ can give a plan that needs more
@@ -24,7 +26,7 @@ checked (:meth:`PlanTracker.plan_is_safe`, with ``friction_reserve`` and
 ``leg_length_reserve``); when it misses a margin and δ ≠ 0, it is solved again with δ/2
 and then δ = 0, and the first plan that passes is flown (else the δ = 0 one). Attitude
 regulation thus never costs feasibility; the hop reports ``replans`` and
-``plan_feasible``.
+``plan_feasible``. The loop is :func:`.liftoff_shift.first_safe_plan`.
 
 **Failed solve.** It falls back to the closed-form stance at the free-time optimum
 (``fallback`` = 1). The plan/plant mismatch cases (``overrun``, ``cut``, ``late``) are
