@@ -86,7 +86,7 @@ def test_a_service_that_cannot_start_is_reported(tmp_path):
     bad = tmp_path / "not-a-library.h5"
     bad.write_text("no")
     with pytest.raises(study.ServiceStartError):
-        with study.serve(bad, ready_timeout=5.0):
+        with study.serve(bad, ready_timeout=1.0):
             pass
 
 

@@ -15,7 +15,7 @@ from jobs import study
 from trajlib.sim import PDController, SimConfig, Terrain, simulate
 
 SMOKE_SEEDS = 5
-SMOKE_HOPS = 10  # 5 runs x 10 hops = 50 hops of the library controller (and of the PD)
+SMOKE_HOPS = 10  # 5 runs x 10 hops = 50 hops of the library controller
 
 
 @pytest.mark.parametrize(
@@ -89,12 +89,13 @@ def test_bad_options_are_one_line_and_exit_3(argv, tmp_path, capsys):
 
 
 def test_smoke_study_through_http(tmp_path):
-    """The CI smoke study: 50 hops of the library controller over HTTP, and the PD's."""
+    """The CI smoke study: 50 hops of the library controller over HTTP (the PD's jumps
+    against the library's are asserted in tests/test_library_controller.py)."""
     path, _ = default_library()
     out = tmp_path / "study"
     argv = [
         "--controllers",
-        "library,pd",
+        "library",
         "--levels",
         "1",
         "--seeds",
@@ -113,7 +114,7 @@ def test_smoke_study_through_http(tmp_path):
     assert study.main(argv) == study.EXIT_OK
     with (out / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 * SMOKE_SEEDS
+    assert len(rows) == SMOKE_SEEDS
     lib_rows = [r for r in rows if r["controller"] == "library"]
     assert sum(int(r["hops"]) for r in lib_rows) == SMOKE_SEEDS * SMOKE_HOPS
     # every touchdown's plan came from the served library or, counted, from a fallback
@@ -135,11 +136,7 @@ def test_smoke_study_through_http(tmp_path):
     assert g["success_ci95"] == [lo, hi] and lo <= p <= hi
     for name in ("success_vs_noise", "torque_jumps", "phase_change_time"):
         assert (out / f"{name}.png").stat().st_size > 0
-    # the PD's liftoff jumps are its swing saturating: orders above the library's
-    jumps = {
-        c: np.abs(
-            [v for r in report["runs"] if r["controller"] == c for v in r["extras"]["tau_jumps_lo"]]
-        )
-        for c in ("pd", "library")
-    }
-    assert np.median(jumps["pd"]) > 100 * np.median(jumps["library"])
+    # every liftoff of a served plan starts at τ ≈ 0: its jumps are far below τ_max
+    jumps = np.abs([v for r in report["runs"] for v in r["extras"]["tau_jumps_lo"]])
+    assert jumps.size >= SMOKE_SEEDS * SMOKE_HOPS
+    assert np.median(jumps) < 1e-2 * tl.HopperParams().tau_max
