@@ -245,6 +245,10 @@ def build_schemas(axes: list[AxisBounds], *, max_batch: int, max_samples: int) -
     margins = dict[str, float | None]
     answer_common = {
         "source": (Literal["library", "solver"], ...),
+        "constrained": (
+            bool,
+            Field(description="the plan came from a library built with the path limits"),
+        ),
         "checksum": (str, Field(description="SHA-256 of the library file that answered")),
         "units": (dict[str, str], Field(description="unit of every channel returned")),
     }

@@ -56,6 +56,7 @@ def stance_answer_body(lib: LoadedLibrary, a: tl.StanceAnswer, include_nodes: bo
     names = tuple(a.channels)
     body = {
         "source": a.source,
+        "constrained": lib.constrained and a.source == "library",
         "checksum": lib.checksum,
         "units": _units(names),
         "duration": float(a.duration[0]),
@@ -143,6 +144,7 @@ def stance_batch(lib: LoadedLibrary, q) -> bytes:
         {
             "nodes": nodes,
             "source": "library",
+            "constrained": lib.constrained,
             "checksum": lib.checksum,
             "units": _units(names),
             "duration": np.ascontiguousarray(a.duration),

@@ -52,6 +52,11 @@ class LoadedLibrary:
     def axes(self) -> tuple[tl.Axis, ...]:
         return self.library.axes
 
+    @property
+    def constrained(self) -> bool:
+        """Whether the library was built with the path limits (``problem.constrained``)."""
+        return bool(self.library.grid_spec.get("problem", {}).get("constrained", False))
+
 
 @dataclass(frozen=True)
 class ReloadOutcome:
@@ -143,6 +148,7 @@ def _metadata(path: Path, checksum: str, lib: tl.StanceLibrary) -> dict:
         },
         "cost": lib.cost,
         "convention": lib.convention,
+        "constrained": bool(lib.grid_spec.get("problem", {}).get("constrained", False)),
         "attitude": bool(lib.grid_spec.get("problem", {}).get("attitude", False)),
         "constants": {
             k: {"value": v, "units": tl.STANCE_INPUTS[k].units if k in tl.STANCE_INPUTS else ""}

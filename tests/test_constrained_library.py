@@ -49,3 +49,19 @@ def test_infeasible_constrained_entries_are_recorded_not_stored(tmp_path):
     friction = 1 << tl.CONSTRAINT_NAMES.index("friction")
     assert np.all(lib.records["binding_mask"] & friction)
     assert all(b"friction" in m for m in lib.records["message"].ravel())
+
+
+def test_service_says_an_answer_came_from_a_constrained_library(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from server import ServiceSettings, create_app
+
+    built = tmp_path / "c.h5"
+    assert _build(built, "params.mu=0.5", "problem.constrained=true") == 0
+    for path, expected in ((built, True), (TINY.parent / "stance-library-1.1.0.h5", False)):
+        c = TestClient(create_app(ServiceSettings(library=path)))
+        assert c.get("/v1/library").json()["constrained"] is expected
+        body = {"point": {"gamma": 0.09, "dx": 0.4, "dl": -2.45}, "samples": 5}
+        assert c.post("/v1/stance", json=body).json()["constrained"] is expected
+        batch = {"queries": [{"point": body["point"]}], "samples": 5}
+        assert c.post("/v1/stance/batch", json=batch).json()["constrained"] is expected
