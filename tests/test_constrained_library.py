@@ -65,3 +65,24 @@ def test_service_says_an_answer_came_from_a_constrained_library(tmp_path):
         assert c.post("/v1/stance", json=body).json()["constrained"] is expected
         batch = {"queries": [{"point": body["point"]}], "samples": 5}
         assert c.post("/v1/stance/batch", json=batch).json()["constrained"] is expected
+
+
+def test_library_controller_hops_on_a_constrained_library(tmp_path):
+    """Issue 13's CI smoke: 50 hops at noise level 1, every plan served feasible."""
+    from trajlib.sim import LibraryController, LibraryControllerConfig, SimConfig, simulate
+    from trajlib.sim.noise import NoiseModel
+
+    out = tmp_path / "default-constrained.h5"
+    args = ["build", "default", "--set", "problem.constrained=true", "--out", str(out)]
+    assert main([*args, "--no-progress", "-j", "2"]) == 0
+    lib = tl.read_library(out)
+    assert lib.feasible.all()  # 125/125 (the unconstrained default preset: 114/125)
+    gait = tl.GaitTarget(dx=lib.constants["gait_dx"], apex=lib.constants["gait_apex"])
+    cfg = LibraryControllerConfig.from_library(
+        lib
+    )  # require_feasible: an infeasible answer is a fallback
+    ctl = LibraryController(tl.StanceLookup(lib), lib.params, gait, cfg)
+    rec = simulate(ctl, noise=NoiseModel(), seed=0, config=SimConfig(hops=50))
+    assert rec.failure is None and rec.hops == 50
+    assert ctl.fallbacks["infeasible"] == 0 and sum(ctl.fallbacks.values()) == 0
+    assert ctl.sources["library"] == len(rec.events_of("touchdown"))
