@@ -24,7 +24,7 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/ruff format --check trajlib jobs bench tests
+	$(BIN)/ruff format --check trajlib jobs bench tests server client
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_solver.py
