@@ -251,6 +251,19 @@ class _Codec:
         arr = np.atleast_2d(np.asarray(points, dtype=float))
         return [self.point(r) for r in arr]
 
+    def query_body(self, point, dpsi0, psi0, liftoff_shift, require_feasible, solve_online):
+        """The body of a one-point query that asks for the plan's node data."""
+        return {
+            "point": self.point(point),
+            "psi0": float(psi0),
+            "liftoff_shift": float(liftoff_shift),
+            **self.options(dpsi0=None if dpsi0 is None else float(dpsi0)),
+            "channels": ["l"],
+            "require_feasible": bool(require_feasible),
+            "solve_online": bool(solve_online),
+            "include_nodes": True,
+        }
+
     @staticmethod
     def options(**kw) -> dict:
         return {k: v for k, v in kw.items() if v is not None}
@@ -345,6 +358,35 @@ def _raise_for_problem(response: httpx.Response) -> None:
     raise cls(body)
 
 
+def _encode(body: dict | None) -> tuple[str | None, dict | None]:
+    if body is None:
+        return None, None
+    return json.dumps(body, allow_nan=False), {"content-type": "application/json"}
+
+
+def _transport_failed(exc: httpx.TransportError, attempt: int, retries: int, url) -> None:
+    """A connect error may be retried (returns None); anything else raises at once."""
+    if isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout):
+        if attempt < retries:
+            return None
+        raise ServiceUnreachable(
+            f"cannot connect to {url} after {attempt + 1} attempts ({type(exc).__name__}: {exc})"
+        ) from exc
+    if isinstance(exc, httpx.TimeoutException):
+        raise ServiceTimeout(f"no answer within the timeout ({exc})") from exc
+    raise ServiceUnreachable(f"transport error ({type(exc).__name__}: {exc})") from exc
+
+
+def _final(response: httpx.Response | None, attempt: int, retries: int) -> bool:
+    """Whether ``response`` is the answer (not a connect error or a 503 left to retry)."""
+    return response is not None and (response.status_code != 503 or attempt == retries)
+
+
+def _answer(response: httpx.Response) -> Any:
+    _raise_for_problem(response)
+    return _decode(response)
+
+
 def _retry_wait(attempt: int, backoff: float, response: httpx.Response | None) -> float:
     wait = backoff * 2**attempt
     if response is not None and "retry-after" in response.headers:
@@ -407,26 +449,14 @@ class ServiceLookup:
         self._http.close()
 
     def _request(self, method: str, path: str, body: dict | None = None) -> Any:
-        content = None if body is None else json.dumps(body, allow_nan=False)
-        headers = {"content-type": "application/json"} if body is not None else None
+        content, headers = _encode(body)
         for attempt in range(self.retries + 1):
-            response = None
             try:
                 response = self._http.request(method, path, content=content, headers=headers)
-            except (httpx.ConnectError, httpx.ConnectTimeout) as exc:
-                if attempt == self.retries:
-                    raise ServiceUnreachable(
-                        f"cannot connect to {self._http.base_url} after {attempt + 1} attempts "
-                        f"({type(exc).__name__}: {exc})"
-                    ) from exc
-            except httpx.TimeoutException as exc:
-                raise ServiceTimeout(f"no answer within the timeout ({exc})") from exc
             except httpx.TransportError as exc:
-                raise ServiceUnreachable(f"transport error ({type(exc).__name__}: {exc})") from exc
-            else:
-                if response.status_code != 503 or attempt == self.retries:
-                    _raise_for_problem(response)
-                    return _decode(response)
+                response = _transport_failed(exc, attempt, self.retries, self._http.base_url)
+            if _final(response, attempt, self.retries):
+                return _answer(response)
             time.sleep(_retry_wait(attempt, self.backoff, response))
         raise AssertionError("unreachable")  # pragma: no cover
 
@@ -495,16 +525,9 @@ class ServiceLookup:
     ) -> tl.LookupResult:
         """One point, as :meth:`trajlib.StanceLookup.query` (``cell`` is None if solved)."""
         self._ensure_info()
-        body = {
-            "point": self._codec.point(point),
-            "psi0": float(psi0),
-            "liftoff_shift": float(liftoff_shift),
-            **self._codec.options(dpsi0=None if dpsi0 is None else float(dpsi0)),
-            "channels": ["l"],
-            "require_feasible": bool(require_feasible),
-            "solve_online": bool(solve_online),
-            "include_nodes": True,
-        }
+        body = self._codec.query_body(
+            point, dpsi0, psi0, liftoff_shift, require_feasible, solve_online
+        )
         a = self._codec.answer(self._request("POST", f"{API_PREFIX}/stance", body), False)
         return self._codec.result(a)
 
@@ -534,7 +557,11 @@ class ServiceLookup:
 
 
 class AsyncServiceLookup:
-    """The asynchronous variant of :class:`ServiceLookup` (same parameters and methods)."""
+    """The asynchronous variant of :class:`ServiceLookup` for one-point queries.
+
+    Same parameters; :meth:`query` only (the batch, trajectory and flight calls are on
+    the sync client).
+    """
 
     def __init__(
         self,
@@ -561,26 +588,14 @@ class AsyncServiceLookup:
         await self._http.aclose()
 
     async def _request(self, method: str, path: str, body: dict | None = None) -> Any:
-        content = None if body is None else json.dumps(body, allow_nan=False)
-        headers = {"content-type": "application/json"} if body is not None else None
+        content, headers = _encode(body)
         for attempt in range(self.retries + 1):
-            response = None
             try:
                 response = await self._http.request(method, path, content=content, headers=headers)
-            except (httpx.ConnectError, httpx.ConnectTimeout) as exc:
-                if attempt == self.retries:
-                    raise ServiceUnreachable(
-                        f"cannot connect to {self._http.base_url} after {attempt + 1} attempts "
-                        f"({type(exc).__name__}: {exc})"
-                    ) from exc
-            except httpx.TimeoutException as exc:
-                raise ServiceTimeout(f"no answer within the timeout ({exc})") from exc
             except httpx.TransportError as exc:
-                raise ServiceUnreachable(f"transport error ({type(exc).__name__}: {exc})") from exc
-            else:
-                if response.status_code != 503 or attempt == self.retries:
-                    _raise_for_problem(response)
-                    return _decode(response)
+                response = _transport_failed(exc, attempt, self.retries, self._http.base_url)
+            if _final(response, attempt, self.retries):
+                return _answer(response)
             await asyncio.sleep(_retry_wait(attempt, self.backoff, response))
         raise AssertionError("unreachable")  # pragma: no cover
 
@@ -600,16 +615,9 @@ class AsyncServiceLookup:
     ) -> tl.LookupResult:
         """As :meth:`ServiceLookup.query`."""
         await self._ensure_info()
-        body = {
-            "point": self._codec.point(point),
-            "psi0": float(psi0),
-            "liftoff_shift": float(liftoff_shift),
-            **self._codec.options(dpsi0=None if dpsi0 is None else float(dpsi0)),
-            "channels": ["l"],
-            "require_feasible": bool(require_feasible),
-            "solve_online": bool(solve_online),
-            "include_nodes": True,
-        }
+        body = self._codec.query_body(
+            point, dpsi0, psi0, liftoff_shift, require_feasible, solve_online
+        )
         a = self._codec.answer(await self._request("POST", f"{API_PREFIX}/stance", body), False)
         return self._codec.result(a)
 

@@ -404,3 +404,22 @@ def test_schemathesis_finds_nothing(live, tmp_path):
     tail = "\n".join(r.stdout.splitlines()[-40:])
     assert r.returncode == 0, tail
     assert "No issues found" in r.stdout, tail
+
+
+def test_async_client_answers_like_the_sync_one(live):
+    import asyncio
+
+    from client.http import AsyncServiceLookup
+
+    _, url = live
+
+    async def both():
+        async with AsyncServiceLookup(url, timeout=5.0) as c:
+            return await c.query(GOOD)
+
+    a = asyncio.run(both())
+    with ServiceLookup(url, timeout=5.0) as c:
+        b = c.query(GOOD)
+    assert a.cell == b.cell and a.trajectory.duration == b.trajectory.duration
+    t = b.trajectory.uniform_times(11)
+    np.testing.assert_array_equal(a.trajectory("F", t), b.trajectory("F", t))
