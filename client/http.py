@@ -400,7 +400,28 @@ def _retry_wait(attempt: int, backoff: float, response: httpx.Response | None) -
 # --- the clients --------------------------------------------------------------------------
 
 
-class ServiceLookup:
+class _Client:
+    """What both clients hold: the retry policy, an httpx client and the codec."""
+
+    _HTTP: type = httpx.Client
+
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        timeout: float = DEFAULT_TIMEOUT,
+        retries: int = DEFAULT_RETRIES,
+        backoff: float = DEFAULT_BACKOFF,
+        transport=None,
+    ):
+        self.retries, self.backoff = int(retries), float(backoff)
+        self._http = self._HTTP(
+            base_url=base_url, timeout=httpx.Timeout(timeout), transport=transport
+        )
+        self._codec = _Codec()
+
+
+class ServiceLookup(_Client):
     """Synchronous client of a trajectory service (see the module docstring).
 
     Parameters
@@ -414,8 +435,7 @@ class ServiceLookup:
     backoff : float
         First wait between attempts, s.
     transport : httpx.BaseTransport, optional
-        For in-process use (e.g. ``httpx.ASGITransport`` is async-only; tests use a live
-        server).
+        A custom transport (tests use a live server instead).
 
     Examples
     --------
@@ -423,21 +443,6 @@ class ServiceLookup:
     ...     r = look.query({"gamma": 0.09, "dx": 0.4, "dl": -2.45})
     ...     r.trajectory.evaluate([0.0, 0.1], ("F",))
     """
-
-    def __init__(
-        self,
-        base_url: str,
-        *,
-        timeout: float = DEFAULT_TIMEOUT,
-        retries: int = DEFAULT_RETRIES,
-        backoff: float = DEFAULT_BACKOFF,
-        transport: httpx.BaseTransport | None = None,
-    ):
-        self.retries, self.backoff = int(retries), float(backoff)
-        self._http = httpx.Client(
-            base_url=base_url, timeout=httpx.Timeout(timeout), transport=transport
-        )
-        self._codec = _Codec()
 
     def __enter__(self) -> ServiceLookup:
         return self
@@ -556,27 +561,14 @@ class ServiceLookup:
         return _Codec.flight(self._request("POST", f"{API_PREFIX}/flight", body))
 
 
-class AsyncServiceLookup:
+class AsyncServiceLookup(_Client):
     """The asynchronous variant of :class:`ServiceLookup` for one-point queries.
 
-    Same parameters; :meth:`query` only (the batch, trajectory and flight calls are on
-    the sync client).
+    Same parameters (``transport`` an ``httpx.AsyncBaseTransport``); :meth:`query` only
+    (the batch, trajectory and flight calls are on the sync client).
     """
 
-    def __init__(
-        self,
-        base_url: str,
-        *,
-        timeout: float = DEFAULT_TIMEOUT,
-        retries: int = DEFAULT_RETRIES,
-        backoff: float = DEFAULT_BACKOFF,
-        transport: httpx.AsyncBaseTransport | None = None,
-    ):
-        self.retries, self.backoff = int(retries), float(backoff)
-        self._http = httpx.AsyncClient(
-            base_url=base_url, timeout=httpx.Timeout(timeout), transport=transport
-        )
-        self._codec = _Codec()
+    _HTTP = httpx.AsyncClient
 
     async def __aenter__(self) -> AsyncServiceLookup:
         return self

@@ -43,7 +43,7 @@ from trajlib import (
 )
 
 from .assemble import DEFAULT_FRESH_SEED, build_library_object, check_fresh_points
-from .execute import MissingExtraError, run_shards
+from .execute import MissingExtraError, progress_bar, run_shards
 from .grid import GridSpec, GridSpecError, load_spec, parse_spec, spec_digest
 from .options import OptionError, check_out_path, check_scheduler_address, check_workers
 from .shards import ShardStore, WorkDirError, plan_grid, plan_heldout, work_dir_spec
@@ -95,19 +95,6 @@ class BuildReport:
     wall_time: float
     up_to_date: bool = False
     removed_parts: bool = False
-
-
-def _progress(total: int, initial: int, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        print("progress bar needs tqdm: pip install 'hopper-trajlib[progress]'", file=sys.stderr)
-        return None
-    return tqdm(
-        total=total, initial=initial, unit="entry", desc="stance solves", dynamic_ncols=True
-    )
 
 
 def _published_spec(out: Path) -> str | None:
@@ -219,7 +206,9 @@ def build(
     resumed = len(results)
     done_points = sum(t.ids.size for t in tasks if t.name in results)
     stream = run_shards(spec, todo, workers=workers, scheduler=scheduler)
-    bar = _progress(n_grid + n_held, done_points, progress)
+    bar = progress_bar(
+        n_grid + n_held, enabled=progress, unit="entry", desc="stance solves", initial=done_points
+    )
     solved = 0
     try:
         for task, result in stream:

@@ -8,8 +8,10 @@ tasks are recomputed); that is harmless because nothing is written by the task.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Iterator, Sequence
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any
 
 from trajlib import TrajlibError
 
@@ -18,7 +20,14 @@ from .options import check_scheduler_address
 from .shards import ShardTask
 from .solve import solve_shard
 
-__all__ = ["run_shards", "MissingExtraError", "DASK_RETRIES", "DASK_CONNECT_TIMEOUT"]
+__all__ = [
+    "run_shards",
+    "map_unordered",
+    "progress_bar",
+    "MissingExtraError",
+    "DASK_RETRIES",
+    "DASK_CONNECT_TIMEOUT",
+]
 
 DASK_RETRIES = 2  # resubmissions of a shard whose worker died
 DASK_CONNECT_TIMEOUT = "30s"
@@ -28,29 +37,57 @@ class MissingExtraError(TrajlibError, ImportError):
     """An optional dependency (an extra of hopper-trajlib) is not installed."""
 
 
-def _serial(spec: GridSpec, tasks: Sequence[ShardTask]) -> Iterator[tuple[ShardTask, dict]]:
-    for t in tasks:
-        yield t, solve_shard(spec, t)
+def progress_bar(total: int, *, enabled: bool, unit: str, desc: str, initial: int = 0):
+    """A tqdm bar, or None when disabled or when tqdm (the ``progress`` extra) is missing."""
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        print("progress bar needs tqdm: pip install 'hopper-trajlib[progress]'", file=sys.stderr)
+        return None
+    return tqdm(total=total, initial=initial, unit=unit, desc=desc, dynamic_ncols=True)
 
 
-def _pool(
-    spec: GridSpec, tasks: Sequence[ShardTask], workers: int
-) -> Iterator[tuple[ShardTask, dict]]:
+def map_unordered(
+    fn: Callable,
+    items: Sequence,
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    shared=None,
+    key: Callable | None = None,
+    initializer: Callable | None = None,
+) -> Iterator[tuple[Any, Any]]:
+    """``(item, fn(item))`` — or ``fn(shared, item)`` — as each finishes, in any order.
+
+    In this process (``workers`` 1), on a forked local process pool, or on a Dask
+    distributed scheduler, where ``shared`` is scattered once to every worker and ``key``
+    names each item's task (same key, same task; without it a task is not pure). A lost
+    Dask worker's tasks are resubmitted :data:`DASK_RETRIES` times, so ``fn`` must only
+    compute. ``initializer`` runs in each pool worker.
+    """
+    args = () if shared is None else (shared,)
+    if scheduler is not None:
+        yield from _dask(fn, items, scheduler, shared, key)
+        return
+    if workers <= 1:
+        for item in items:
+            yield item, fn(*args, item)
+        return
     # fork: workers start in milliseconds and inherit the imported scipy; every task is
     # submitted before the caller starts its progress-bar thread.
     ctx = multiprocessing.get_context("fork")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=initializer)
     try:
-        futures = {pool.submit(solve_shard, spec, t): t for t in tasks}
+        futures = {pool.submit(fn, *args, item): item for item in items}
         for fut in as_completed(futures):
             yield futures.pop(fut), fut.result()
-    finally:
+    finally:  # on an error or a signal, drop the queued tasks instead of running them
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _dask(
-    spec: GridSpec, tasks: Sequence[ShardTask], address: str
-) -> Iterator[tuple[ShardTask, dict]]:
+def _dask(fn, items, address: str, shared, key) -> Iterator[tuple[Any, Any]]:
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -59,16 +96,19 @@ def _dask(
             "--scheduler needs Dask distributed: pip install 'hopper-trajlib[dask]'"
         ) from exc
     with Client(address, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False) as client:
-        [spec_future] = client.scatter([spec], broadcast=True, hash=False)
+        args = ()
+        if shared is not None:
+            [shared_future] = client.scatter([shared], broadcast=True, hash=False)
+            args = (shared_future,)
         futures = {}
-        for t in tasks:
-            key = f"hopper-shard-{spec.sha256[:16]}-{t.name}"  # same key = same task
-            futures[client.submit(solve_shard, spec_future, t, key=key, retries=DASK_RETRIES)] = t
+        for item in items:
+            opts = {"key": key(item)} if key is not None else {"pure": False}
+            futures[client.submit(fn, *args, item, retries=DASK_RETRIES, **opts)] = item
         for fut in dask_completed(list(futures), loop=client.loop):
-            task = futures.pop(fut)
+            item = futures.pop(fut)
             result = fut.result()
             fut.release()
-            yield task, result
+            yield item, result
 
 
 def run_shards(
@@ -100,8 +140,11 @@ def run_shards(
         check_scheduler_address(scheduler)
     if not tasks:
         return iter(())
-    if scheduler is not None:
-        return _dask(spec, tasks, scheduler)
-    if workers <= 1:
-        return _serial(spec, tasks)
-    return _pool(spec, tasks, workers)
+    return map_unordered(
+        solve_shard,
+        tasks,
+        workers=workers,
+        scheduler=scheduler,
+        shared=spec,
+        key=lambda t: f"hopper-shard-{spec.sha256[:16]}-{t.name}",  # same key = same task
+    )

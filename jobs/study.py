@@ -46,7 +46,6 @@ import contextlib
 import csv
 import json
 import math
-import multiprocessing
 import os
 import signal
 import socket
@@ -54,8 +53,7 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import cache
 from pathlib import Path
@@ -76,7 +74,7 @@ from trajlib.sim import (
 )
 from trajlib.sim.controllers.library_controller import DEFAULT_DEADLINE
 
-from .execute import MissingExtraError
+from .execute import MissingExtraError, map_unordered, progress_bar
 from .options import OptionError, check_scheduler_address, check_workers
 
 __all__ = [
@@ -384,53 +382,10 @@ def run_one(spec: RunSpec) -> RunResult:
 # --- running many ---------------------------------------------------------------------
 
 
-def _progress(total: int, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        print("progress bar needs tqdm: pip install 'hopper-trajlib[progress]'", file=sys.stderr)
-        return None
-    return tqdm(total=total, unit="run", desc="simulations", dynamic_ncols=True)
-
-
 def _default_sigterm() -> None:
     # a forked worker inherits exit_on_sigterm's handler, whose SystemExit the pool would
     # catch as a task's result, and keep working: a worker dies on SIGTERM
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
-def _pool(specs: Sequence[RunSpec], workers: int) -> Iterator[tuple[RunSpec, RunResult]]:
-    if workers <= 1:
-        for s in specs:
-            yield s, run_one(s)
-        return
-    # fork, as the library build: workers start at once with trajlib imported
-    ctx = multiprocessing.get_context("fork")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_default_sigterm)
-    try:
-        futures = {pool.submit(run_one, s): s for s in specs}
-        for fut in as_completed(futures):
-            yield futures.pop(fut), fut.result()
-    finally:  # on an error or SIGTERM, drop the queued runs instead of running them all
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _dask(specs: Sequence[RunSpec], address: str) -> Iterator[tuple[RunSpec, RunResult]]:
-    try:
-        from distributed import Client
-        from distributed import as_completed as dask_completed
-    except ImportError as exc:
-        raise MissingExtraError(
-            "--scheduler needs Dask distributed: pip install 'hopper-trajlib[dask]'"
-        ) from exc
-    from .execute import DASK_CONNECT_TIMEOUT, DASK_RETRIES
-
-    with Client(address, timeout=DASK_CONNECT_TIMEOUT, set_as_default=False) as client:
-        futures = {client.submit(run_one, s, pure=False, retries=DASK_RETRIES): s for s in specs}
-        for fut in dask_completed(list(futures), loop=client.loop):
-            yield futures.pop(fut), fut.result()
 
 
 def run_all(
@@ -441,8 +396,10 @@ def run_all(
     progress: bool = False,
 ) -> list[tuple[RunSpec, RunResult]]:
     """Run every spec on a process pool or a Dask scheduler; results in ``specs`` order."""
-    stream = _dask(specs, scheduler) if scheduler is not None else _pool(specs, workers)
-    bar = _progress(len(specs), progress)
+    stream = map_unordered(
+        run_one, specs, workers=workers, scheduler=scheduler, initializer=_default_sigterm
+    )
+    bar = progress_bar(len(specs), enabled=progress, unit="run", desc="simulations")
     done = {}
     try:
         for spec, result in stream:

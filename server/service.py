@@ -78,32 +78,28 @@ def stance_answer_body(lib: LoadedLibrary, a: tl.StanceAnswer, include_nodes: bo
     return body
 
 
+def _options(q) -> dict:
+    """The lookup options of a one-point query."""
+    return {
+        "samples": q.samples,
+        "times": q.times,
+        "channels": q.channels,
+        "psi0": q.psi0,
+        "dpsi0": q.dpsi0,
+        "liftoff_shift": q.liftoff_shift,
+    }
+
+
 def stance(lib: LoadedLibrary, q) -> tl.StanceAnswer:
     """The library's answer to a one-point query (raises trajlib's lookup errors)."""
     return lib.lookup.answer(
-        [_point(lib, q.point)],
-        samples=q.samples,
-        times=q.times,
-        channels=q.channels,
-        psi0=q.psi0,
-        dpsi0=q.dpsi0,
-        liftoff_shift=q.liftoff_shift,
-        require_feasible=q.require_feasible,
+        [_point(lib, q.point)], require_feasible=q.require_feasible, **_options(q)
     )
 
 
 def stance_online(lib: LoadedLibrary, q, time_limit: float) -> tl.StanceAnswer:
     """An online solve standing in for the library (runs in a worker thread)."""
-    a = lib.lookup.solve(
-        _point(lib, q.point),
-        time_limit=time_limit,
-        samples=q.samples,
-        times=q.times,
-        channels=q.channels,
-        psi0=q.psi0,
-        dpsi0=q.dpsi0,
-        liftoff_shift=q.liftoff_shift,
-    )
+    a = lib.lookup.solve(_point(lib, q.point), time_limit=time_limit, **_options(q))
     if q.require_feasible and not bool(a.feasible[0]):
         failing = {k: float(v[0]) for k, v in a.margins.items() if v[0] < 0}
         raise ProblemError(

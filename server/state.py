@@ -55,7 +55,7 @@ class LoadedLibrary:
     @property
     def constrained(self) -> bool:
         """Whether the library was built with the path limits (``problem.constrained``)."""
-        return bool(self.library.grid_spec.get("problem", {}).get("constrained", False))
+        return self.metadata["constrained"]
 
 
 @dataclass(frozen=True)

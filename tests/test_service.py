@@ -111,6 +111,10 @@ def live(tiny_library):
     _stop(proc)
 
 
+def _no_constant(token: str):
+    raise AssertionError(f"non-JSON token {token} in a problem document")
+
+
 def _post(c, path, body=None, content=None, headers=None):
     if content is not None:
         return c.post(
@@ -219,8 +223,7 @@ def test_bad_input_table(app_client, what, request_body, status, slug):
     body = r.json()
     assert body["type"] == problem_type(slug) and body["status"] == status
     assert body["title"] == PROBLEMS[slug][1] and body["detail"]
-    text = r.text.lower()
-    assert "nan" not in text.replace('"nan"', "") or "value" in body  # never a bare NaN
+    json.loads(r.text, parse_constant=_no_constant)  # strict JSON: no bare NaN/Infinity
 
 
 def test_problems_name_the_field_value_and_range(app_client):
@@ -231,7 +234,7 @@ def test_problems_name_the_field_value_and_range(app_client):
         app_client, "/v1/stance", content=b'{"point": {"gamma": NaN, "dx": 0.4, "dl": -2.45}}'
     )
     assert r.json()["field"] == "point.gamma" and r.json()["value"] == "nan"
-    json.loads(r.text)  # strict JSON: no NaN token anywhere
+    json.loads(r.text, parse_constant=_no_constant)  # strict JSON: no NaN token anywhere
 
 
 def test_solve_endpoint_answers_outside_the_grid(app_client):

@@ -12,7 +12,7 @@ given; with x = −l sin γ, y = l cos γ at l = l0, ẏ = (l̇ + ẋ sin γ) / 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -152,6 +152,6 @@ def problem_from_inputs(
 def solver_options(solver: dict, time_limit: float | None = None) -> SolverOptions:
     """:class:`SolverOptions` from a grid spec's ``solver`` table, optionally time-capped (s)."""
     opts = SolverOptions(**solver)
-    if time_limit is not None:
-        opts = SolverOptions(**{**solver, "time_limit": min(opts.time_limit, time_limit)})
-    return opts
+    if time_limit is None:
+        return opts
+    return replace(opts, time_limit=min(opts.time_limit, time_limit))

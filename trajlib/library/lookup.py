@@ -12,8 +12,8 @@ A query is answered in four steps, all NumPy over the m query points at once:
    in s (:func:`~trajlib.library.sampling.correction_basis`) that removes the difference
    between the query's boundary vector (in s-units, with the interpolated T) and the
    interpolation of the corners' boundary vectors. The answer then meets the query's
-   boundary conditions to the corners' own residual (1e-16 relative in the default
-   library), so with the consistent convention F = τ = 0 at both ends; at a grid node the
+   boundary conditions to the corners' own residual (the stored entries meet theirs to
+   round-off), so with the consistent convention F = τ = 0 at both ends; at a grid node the
    correction is exactly zero and the stored entry comes back bitwise. A liftoff-angle
    shift δ (γ_lo = −γ_td + δ) is applied the same way, through the liftoff target.
 4. **Derive** every other channel from the corrected flat outputs through the flatness
@@ -144,9 +144,6 @@ class StanceLookup:
                 # fmin: NaN margins only at failed corners, whose cells are never answered.
                 margins[m] = np.fmin(margins[m], library.records[f"margin_{m}"][view])
         self.cell_margins = margins
-        self._flat = np.nan_to_num(library.flat)  # NaNs only at failed entries, never weighted
-        self._psi = np.nan_to_num(library.psi)
-        self._T = np.nan_to_num(library.duration)
         self._convention = library.convention
         self._attitude = bool(library.grid_spec.get("problem", {}).get("attitude", False))
         self._constants = {k: float(v) for k, v in library.constants.items()}
@@ -159,8 +156,9 @@ class StanceLookup:
         n = int(np.prod(shape))
         N = self.s.size
         nodes = np.stack(np.meshgrid(*self._axes, indexing="ij"), axis=-1).reshape(-1, d)
-        T = self._T.reshape(n)
-        flat = self._flat.reshape(n, 2, 4, N)
+        # NaNs only at failed entries, whose cells are never answered (never weighted).
+        T = np.nan_to_num(library.duration).reshape(n)
+        flat = np.nan_to_num(library.flat).reshape(n, 2, 4, N)
         with np.errstate(all="ignore"):  # failed entries are zeros; their rows are never used
             own = np.nan_to_num(self._targets(nodes, T, 0.0))
             d_t = np.moveaxis(flat / T[:, None, None, None] ** np.arange(4)[:, None], 0, 2)
@@ -171,7 +169,7 @@ class StanceLookup:
                 [
                     T.reshape(n, 1),
                     flat.reshape(n, -1),
-                    self._psi.reshape(n, -1),
+                    np.nan_to_num(library.psi).reshape(n, -1),
                     dddpsi_s,
                     own.reshape(n, -1),
                 ],
@@ -323,13 +321,9 @@ class StanceLookup:
         x = self.as_points(points)
         cell, frac = self.locate(x)
         self._check_cells(x, cell, self.require_feasible)
-        w, rows = self._weights(cell, frac)
-        n = self._rows.shape[0]
-        N = self.s.size
-        T = np.einsum("mc,mc->m", w, self._T.reshape(n)[rows])
-        flat = np.einsum("mc,mc...->m...", w, self._flat.reshape(n, 2, 4, N)[rows])
-        psi = np.einsum("mc,mc...->m...", w, self._psi.reshape(n, 3, N)[rows])
-        return InterpolatedSamples(T, flat, psi, cell)
+        R, c, m, N = self._interpolate_rows(cell, frac), self._cols, x.shape[0], self.s.size
+        flat = R[:, c[1] : c[2]].reshape(m, 2, 4, N)
+        return InterpolatedSamples(R[:, 0], flat, R[:, c[2] : c[3]].reshape(m, 3, N), cell)
 
     def _inputs(self, x: np.ndarray) -> dict[str, np.ndarray]:
         out: dict[str, np.ndarray | float] = dict(self._constants)
