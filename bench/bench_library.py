@@ -8,7 +8,8 @@ LocalCluster on loopback, 2 workers × 1 thread, started once before its timings
 
 Usage::
 
-    python bench/bench_library.py [--spec default] [--repeats 3] [--json out.json]
+    python bench/bench_library.py [--spec default] [--set problem.constrained=true]
+                                  [--repeats 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -40,13 +41,20 @@ def _time(spec, tasks, **kw) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--spec", default="default")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--repeats", type=int, default=DEFAULT_REPEATS)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, args.overrides)
     tasks = plan_grid(spec)
     n = sum(t.ids.size for t in tasks)
-    out = {"spec": spec.name, "entries": n, "shards": len(tasks), "repeats": args.repeats}
+    out = {
+        "spec": spec.name,
+        "overrides": args.overrides,
+        "entries": n,
+        "shards": len(tasks),
+        "repeats": args.repeats,
+    }
     times = {}
     times["serial"] = [_time(spec, tasks, workers=1) for _ in range(args.repeats)]
     times["local_2"] = [_time(spec, tasks, workers=WORKERS) for _ in range(args.repeats)]

@@ -7,6 +7,7 @@ tasks are recomputed); that is harmless because nothing is written by the task.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -15,6 +16,7 @@ from typing import Any
 
 from trajlib import TrajlibError
 
+from .allocator import relax_malloc_trim
 from .grid import GridSpec
 from .options import check_scheduler_address
 from .shards import ShardTask
@@ -100,15 +102,22 @@ def _dask(fn, items, address: str, shared, key) -> Iterator[tuple[Any, Any]]:
         if shared is not None:
             [shared_future] = client.scatter([shared], broadcast=True, hash=False)
             args = (shared_future,)
+        task = functools.partial(_in_dask_worker, fn)
         futures = {}
         for item in items:
             opts = {"key": key(item)} if key is not None else {"pure": False}
-            futures[client.submit(fn, *args, item, retries=DASK_RETRIES, **opts)] = item
+            futures[client.submit(task, *args, item, retries=DASK_RETRIES, **opts)] = item
         for fut in dask_completed(list(futures), loop=client.loop):
             item = futures.pop(fut)
             result = fut.result()
             fut.release()
             yield item, result
+
+
+def _in_dask_worker(fn: Callable, *args):
+    """Run ``fn(*args)`` in a Dask worker, with its malloc trimming relaxed first."""
+    relax_malloc_trim()
+    return fn(*args)
 
 
 def run_shards(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import subprocess
@@ -13,8 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import jobs.allocator
 from jobs.assemble import DEFAULT_FRESH_SEED, check_fresh_points
 from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY, EXIT_OK, EXIT_SPEC, build, main
+from jobs.execute import map_unordered
 from jobs.grid import GridSpecError, load_spec, parse_spec
 from jobs.shards import plan_grid, plan_heldout, snake_order
 from trajlib import SolveStatus
@@ -126,8 +129,25 @@ def test_dask_local_cluster_is_bit_identical_to_serial(reference, tmp_path):
             text=True,
             timeout=180,
         )
+        # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (20 % slower
+        # solves); every task relaxes it before it runs.
+        probe = functools.partial(getattr, jobs.allocator)
+        relaxed = dict(map_unordered(probe, ["_relaxed"] * 4, scheduler=cluster.scheduler_address))
     assert proc.returncode == EXIT_OK, proc.stderr
     assert data_digests(read_library(out)) == data_digests(reference)
+    assert relaxed == {"_relaxed": True}
+
+
+@pytest.mark.parametrize(
+    ("env", "expected"), [({"MALLOC_TRIM_THRESHOLD_": "65536"}, "True"), ({}, "False")]
+)
+def test_malloc_trim_is_relaxed_only_where_dask_set_it(env, expected):
+    base = {k: v for k, v in _env().items() if k != "MALLOC_TRIM_THRESHOLD_"}
+    code = "from jobs.allocator import relax_malloc_trim as r; print(r(), r())"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=base | env, capture_output=True, text=True
+    )
+    assert proc.stdout.split() == [expected, expected], proc.stderr
 
 
 def test_sigkill_then_resume_is_bit_identical(tmp_path):
