@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench mutate clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -29,5 +29,12 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/bench_solver.py
 
+# mutation testing, one module (or glob) at a time: make mutate MODULE=trajlib.model
+# (not in CI: see docs/testing.md for the run times and the scores)
+MODULE ?= trajlib.planning.quintic
+mutate: $(STAMP)
+	$(BIN)/mutmut run "$(MODULE)*"
+	$(BIN)/mutmut results
+
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out mutants

@@ -27,3 +27,13 @@ def tiny_library(tmp_path_factory):
     spec = Path(__file__).parent / "data" / "tiny.toml"
     assert main(["build", str(spec), "--out", str(out), "--no-progress"]) == 0
     return out
+
+
+@pytest.fixture(autouse=True)
+def _restore_sigterm():
+    """A job's ``main()`` called in-process installs a SIGTERM handler; keep it to its test."""
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    yield
+    signal.signal(signal.SIGTERM, before)
