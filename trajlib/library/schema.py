@@ -53,6 +53,8 @@ LibraryCorruptError: a reader sees only this tree, never a bare RuntimeError or 
 
 from __future__ import annotations
 
+import re
+
 from ..model.errors import TrajlibError
 from ..planning.constrained import CONSTRAINT_NAMES
 from ..planning.trajectory import CHANNEL_UNITS
@@ -276,11 +278,16 @@ def check_schema(schema: object, version: object) -> int:
     return minor
 
 
+# ASCII digits, no sign, no leading zeros, no whitespace: int() alone took "1.-1.0", which
+# made every record field optional (older minors fill missing ones with 0 = converged).
+_SEMVER = re.compile(r"(0|[1-9][0-9]*)\.(0|[1-9][0-9]*)\.(0|[1-9][0-9]*)")
+
+
 def _parse_version(text: str) -> tuple[int, int, int]:
-    try:
-        major, minor, patch = (int(x) for x in str(text).split("."))
-    except ValueError:
+    match = _SEMVER.fullmatch(str(text))
+    if match is None:
         raise SchemaVersionError(
             f"`schema_version` is expected to be semver MAJOR.MINOR.PATCH, but got {text!r}."
-        ) from None
+        )
+    major, minor, patch = (int(x) for x in match.groups())
     return major, minor, patch
