@@ -1,0 +1,164 @@
+"""Time per phase change: the library controller through HTTP against the online BVP solve.
+
+Issue 11's criterion: the median time per phase change through HTTP is 2 ms or less,
+against the online solve's median, measured in the same run. This runs, in one process
+and alternating, the library controller against a real ``hopper-serve`` subprocess (one
+kept-alive connection, deadline 1 s so that every plan is the library's) and the online
+BVP controller, each for ``--hops`` hops at noise level 1 on the same seeds, ``--repeats``
+times, and prints medians over the runs of the per-run medians:
+
+- the library controller's query through HTTP (``source_time`` of its library-served
+  touchdowns: request, server, transport, parse and the rebuilt trajectory);
+- the online BVP controller's stance solve (``solver_time``);
+- each controller's whole touchdown hook (δ search, plan, guard, sampling) and liftoff
+  hook (both plan the flight in closed form, in process);
+
+with the ratios solve / query and BVP hook / library hook. Timings on a loaded machine
+are inflated; the ratios, from the same run, are the robust part.
+
+Usage::
+
+    python bench/bench_phase_change.py [--library out/library/default.h5]
+        [--hops 20] [--seeds 0,1,2] [--repeats 2] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import trajlib as tl  # noqa: E402
+from jobs.study import serve, service_client, source_errors  # noqa: E402
+from trajlib.sim import (  # noqa: E402
+    BVPController,
+    LibraryController,
+    LibraryControllerConfig,
+    SimConfig,
+    simulate,
+)
+from trajlib.sim.noise import NoiseModel  # noqa: E402
+
+NOISE_LEVEL = 1.0  # multiples of the physical σ
+DEADLINE = 1.0  # s: no answer is discarded as late, so every plan is the library's
+MS = 1e3
+
+
+def _timed(hook, times: list):
+    def run(obs):
+        t0 = time.perf_counter()
+        out = hook(obs)
+        times.append(time.perf_counter() - t0)
+        return out
+
+    return run
+
+
+def _run(ctl, lib: tl.StanceLibrary, hops: int, seed: int) -> dict[str, list[float]]:
+    """Simulate ``hops`` hops; the hook times (s) and the controller's stance log."""
+    td, lo = [], []
+    ctl.on_touchdown = _timed(ctl.on_touchdown, td)
+    ctl.on_liftoff = _timed(ctl.on_liftoff, lo)
+    noise = NoiseModel().scaled(NOISE_LEVEL)
+    rec = simulate(ctl, lib.params, SimConfig(hops=hops), noise, seed)
+    stance = [s for s in ctl.solves if s["kind"] == "stance"]
+    return {"hops": rec.hops, "td": td, "lo": lo[1:], "stance": stance}  # lo[0]: the start
+
+
+def _median_ms(values) -> float:
+    return float(np.median(values)) * MS if len(values) else float("nan")
+
+
+def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
+    """Per-run medians (ms) of each quantity, library (HTTP) and BVP runs alternating."""
+    lib = tl.read_library(library)
+    gait = tl.GaitTarget(dx=lib.constants["gait_dx"], apex=lib.constants["gait_apex"])
+    cfg = LibraryControllerConfig.from_library(lib, deadline=DEADLINE)
+    runs: dict[str, list[float]] = {
+        k: [] for k in ("query", "lib_td", "lib_lo", "solve", "bvp_td", "bvp_lo")
+    }
+    counts = {"queries": 0, "library_plans": 0, "touchdowns": 0, "solves": 0}
+    with contextlib.ExitStack() as stack:
+        url, _ = stack.enter_context(serve(library))
+        client = service_client(url, DEADLINE, stack)
+        for _ in range(repeats):
+            for seed in seeds:
+                ctl = LibraryController(
+                    client, lib.params, gait, cfg, source_errors=source_errors()
+                )
+                r = _run(ctl, lib, hops, seed)
+                served = [s["source_time"] for s in r["stance"] if s["source"] == "library"]
+                runs["query"].append(_median_ms(served))
+                runs["lib_td"].append(_median_ms(r["td"]))
+                runs["lib_lo"].append(_median_ms(r["lo"]))
+                counts["queries"] += len(served)
+                counts["library_plans"] += ctl.sources["library"]
+                counts["touchdowns"] += len(r["td"])
+                b = _run(BVPController(lib.params, gait), lib, hops, seed)
+                runs["solve"].append(_median_ms([s["solver_time"] for s in b["stance"]]))
+                runs["bvp_td"].append(_median_ms(b["td"]))
+                runs["bvp_lo"].append(_median_ms(b["lo"]))
+                counts["solves"] += len(b["stance"])
+    med = {k: float(np.median(v)) for k, v in runs.items()}
+    return {
+        "median_ms": med,
+        "per_run_ms": runs,
+        "ratios": {
+            "solve_over_query": med["solve"] / med["query"],
+            "bvp_td_over_library_td": med["bvp_td"] / med["lib_td"],
+        },
+        "counts": counts,
+        "hops": hops,
+        "seeds": seeds,
+        "repeats": repeats,
+    }
+
+
+def report(out: dict) -> None:
+    m, r = out["median_ms"], out["ratios"]
+    c = out["counts"]
+    print(
+        f"{out['repeats']} x {len(out['seeds'])} runs of {out['hops']} hops per controller, "
+        f"noise level {NOISE_LEVEL:g}; {c['queries']} queries ({c['library_plans']} library "
+        f"plans of {c['touchdowns']} touchdowns), {c['solves']} online solves"
+    )
+    print("median over runs of the per-run median, ms:")
+    print(f"  library query through HTTP      {m['query']:8.3f}")
+    ratio = r["solve_over_query"]
+    print(f"  online BVP solve                {m['solve']:8.3f}   solve / query {ratio:.1f}")
+    print(f"  library touchdown hook          {m['lib_td']:8.3f}")
+    print(
+        f"  BVP touchdown hook              {m['bvp_td']:8.3f}   "
+        f"BVP / library {r['bvp_td_over_library_td']:.2f}"
+    )
+    print(f"  liftoff hook, library / BVP     {m['lib_lo']:8.3f} / {m['bvp_lo']:.3f}")
+    target = "met" if m["query"] <= 2.0 else "not met"
+    print(f"issue 11, median query through HTTP <= 2 ms: {target} ({m['query']:.2f} ms)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--library", type=Path, default=REPO / "out" / "library" / "default.h5")
+    ap.add_argument("--hops", type=int, default=20, help="hops per run (default 20)")
+    ap.add_argument("--seeds", default="0,1,2", help="noise seeds (default 0,1,2)")
+    ap.add_argument("--repeats", type=int, default=2, help="passes over the seeds (default 2)")
+    ap.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    out = measure(args.library, args.hops, seeds, args.repeats)
+    report(out)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
