@@ -10,6 +10,17 @@ def params():
     return tl.HopperParams()
 
 
+# Every parameter away from 1 and off the defaults: at m = I_b = 1 a division by the mass
+# or the inertia and a multiplication by it give the same number, so they test nothing.
+ODD_HOPPER = tl.HopperParams(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+
+
+@pytest.fixture(scope="session", params=["default", "odd"])
+def any_hopper(request):
+    """The default hopper, then one with no unit parameters (:data:`ODD_HOPPER`)."""
+    return tl.HopperParams() if request.param == "default" else ODD_HOPPER
+
+
 @pytest.fixture(scope="session")
 def nominal(params):
     """Consistent boundary conditions of the nominal hop at the paper's defaults."""

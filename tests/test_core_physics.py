@@ -30,7 +30,8 @@ def test_flatness_forward_reverse_round_trip(params):
     ("fun", "grad"),
     [(effort, effort_gradient), (lambda Y, p: tl.stance_inputs(Y, p)[1], u2_gradient)],
 )
-def test_gradients_match_finite_differences(params, fun, grad):
+def test_gradients_match_finite_differences(any_hopper, fun, grad):
+    params = any_hopper
     rng = np.random.default_rng(3)
     Y = np.array([0.4, 0.1, -1.0, 0.3, 2.0, -4.0]) + 0.05 * rng.normal(size=6)
     g = grad(Y, params)
@@ -45,7 +46,8 @@ def test_gradients_match_finite_differences(params, fun, grad):
 @pytest.mark.parametrize(
     ("grad", "hess"), [(effort_gradient, effort_hessian), (u2_gradient, u2_hessian)]
 )
-def test_hessians_match_finite_differences(params, grad, hess):
+def test_hessians_match_finite_differences(any_hopper, grad, hess):
+    params = any_hopper
     Y = np.array([0.41, 0.12, -1.1, 0.33, 2.2, -3.9])
     H = hess(Y, params)
     for k in range(6):
@@ -54,6 +56,33 @@ def test_hessians_match_finite_differences(params, grad, hess):
         e[k] = h
         fd = (grad(Y + e, params) - grad(Y - e, params)) / (2 * h)
         np.testing.assert_allclose(H[:, k], fd, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("phase", ["stance", "flight"])
+def test_input_rate_is_the_time_derivative_of_u2(any_hopper, phase):
+    """Reference: a central difference in time of u2 along a cubic-in-time flat trajectory."""
+    p = any_hopper
+    c = np.array([[0.45, -0.8, 1.5, 3.0], [0.1, 0.4, -2.0, 7.0]])  # l(t), γ(t) coefficients
+
+    def flat(t):
+        d = [np.polynomial.polynomial.polyder(ci) for ci in c]
+        dd = [np.polynomial.polynomial.polyder(di) for di in d]
+        ev = np.polynomial.polynomial.polyval
+        Y = np.array(
+            [ev(t, c[0]), ev(t, c[1]), ev(t, d[0]), ev(t, d[1]), ev(t, dd[0]), ev(t, dd[1])]
+        )
+        if phase == "flight":
+            Y[0], Y[2], Y[4] = p.l0, 0.0, 0.0
+        return Y, np.array([6 * c[0, 3], 6 * c[1, 3]])
+
+    t, h = 0.07, 1e-6
+    Y, jerk = flat(t)
+    fd = (
+        tl.phase_inputs(phase, flat(t + h)[0], p)[1] - tl.phase_inputs(phase, flat(t - h)[0], p)[1]
+    ) / (2 * h)
+    from trajlib.model.flatness import phase_input_rate
+
+    assert phase_input_rate(phase, Y, jerk, p) == pytest.approx(fd, rel=1e-7)
 
 
 def test_forward_integration_reproduces_flat_trajectory(params, nominal):

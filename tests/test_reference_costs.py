@@ -83,9 +83,12 @@ def _reintegrated_cost(traj, params, rho_u, rho_t, n=4001):
 
 @pytest.mark.parametrize("T", [None, 0.26])
 @pytest.mark.parametrize("method", METHODS)
-def test_effort_weighted_cost_matches_reintegration(params, nominal, T, method):
-    """ρ_u > 0: cost = re-integration of the integrand along the returned trajectory."""
+def test_effort_weighted_cost_matches_reintegration(any_hopper, T, method):
+    """ρ_u > 0: cost = re-integration of the integrand along the returned trajectory, on the
+    default hopper and on one with no unit parameters."""
     rho_u, rho_t = 1e4, 3e5
+    params = any_hopper
+    nominal = tl.stance_boundary(tl.nominal_touchdown(params), params)
     pr = tl.StanceProblem(nominal, params, tl.StanceCost(rho_u=rho_u, rho_t=rho_t), T=T)
     opts = tl.SolverOptions(tol=TOL[method], method=method, max_nodes=20000)
     sol = tl.solve_stance(pr, opts)

@@ -22,6 +22,14 @@ from trajlib.sim.phases import (
 from trajlib.sim.simulate import integrate_fixed
 
 GAMMAS = (-0.3, 0.0, 0.2)
+
+
+@pytest.fixture
+def params(any_hopper):
+    """Each test runs on the default hopper and on one with no unit parameters."""
+    return any_hopper
+
+
 LEG_FORCES = (-5.0, 0.0, 15.0)  # N, total leg force along the leg (positive extends)
 
 

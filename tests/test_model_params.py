@@ -1,0 +1,111 @@
+"""Parameter validation and the ballistic flight time against closed forms (issue 14).
+
+Every refusal must name the field, carry the rejected value and say why, and every
+accepted number must be stored as a float. The flight time is checked against the
+larger root of y_lo + ẏ t − g t²/2 = y_td from numpy's polynomial roots.
+"""
+
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+import trajlib as tl
+from trajlib.model.errors import ParameterError
+from trajlib.model.placement import apex_vertical_speed, flight_time
+
+
+def test_parameter_error_carries_field_value_and_reason():
+    err = ParameterError("cost.rho_t", -3.0, "must be >= 0")
+    assert (err.field, err.value, err.reason) == ("cost.rho_t", -3.0, "must be >= 0")
+    assert "cost.rho_t" in str(err) and "-3.0" in str(err) and "must be >= 0" in str(err)
+
+
+COST_FIELDS = [("w_l", "cost.w_l"), ("w_gamma", "cost.w_gamma")]
+COST_ZERO_OK = [("rho_u", "cost.rho_u"), ("rho_t", "cost.rho_t")]
+
+
+@pytest.mark.parametrize(("attr", "name"), COST_FIELDS + COST_ZERO_OK)
+def test_stance_cost_stores_floats(attr, name):
+    cost = tl.StanceCost(**{attr: 3})
+    assert getattr(cost, attr) == 3.0 and type(getattr(cost, attr)) is float
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+@pytest.mark.parametrize(("attr", "name"), COST_FIELDS + COST_ZERO_OK)
+def test_stance_cost_names_the_refused_field(attr, name, bad):
+    with pytest.raises(ParameterError) as info:
+        tl.StanceCost(**{attr: bad})
+    assert info.value.field == name
+    assert info.value.value is bad or np.isnan(bad) and np.isnan(info.value.value)
+
+
+@pytest.mark.parametrize(("attr", "name"), COST_FIELDS)
+def test_jerk_weights_must_be_positive_but_effort_and_time_may_be_zero(attr, name):
+    with pytest.raises(ParameterError, match="must be > 0") as info:
+        tl.StanceCost(**{attr: 0.0})
+    assert info.value.field == name
+    for zero_ok, _ in COST_ZERO_OK:
+        assert getattr(tl.StanceCost(**{zero_ok: 0.0}), zero_ok) == 0.0
+
+
+@pytest.mark.parametrize("field", [f.name for f in fields(tl.HopperParams)])
+def test_hopper_params_name_the_refused_field(field):
+    with pytest.raises(ParameterError) as info:
+        tl.HopperParams(**{field: -1.0})
+    assert info.value.field == field and info.value.value == -1.0
+    assert info.value.reason == ("must be >= 0" if field == "c" else "must be > 0")
+
+
+def test_leg_stop_must_be_below_rest_length():
+    with pytest.raises(ParameterError, match="must be < l0") as info:
+        tl.HopperParams(l0=0.5, l_min=0.5)
+    assert (info.value.field, info.value.value) == ("l_min", 0.5)
+
+
+def _flight_time_reference(y_lo, dy, y_td, g):
+    roots = np.roots([-0.5 * g, dy, y_lo - y_td])
+    return max(r.real for r in roots if abs(r.imag) < 1e-12)
+
+
+@pytest.mark.parametrize(
+    ("y_lo", "dy", "y_td"),
+    [
+        (0.5, 1.2, 0.5),  # back to the same height
+        (0.5, 0.5, 0.5),  # discriminant 0.25: between 0 and 1
+        (0.55, 0.3, 0.48),  # lands lower than it left
+        (0.5, 2.0, 0.6),  # lands higher than it left
+        (0.5, -0.2, 0.45),  # leaves going down
+    ],
+)
+def test_flight_time_is_the_later_root_of_the_parabola(y_lo, dy, y_td):
+    p = tl.HopperParams(g=9.5)
+    t = flight_time(y_lo, dy, y_td, p)
+    assert t == pytest.approx(_flight_time_reference(y_lo, dy, y_td, p.g), rel=1e-12)
+    assert y_lo + dy * t - 0.5 * p.g * t**2 == pytest.approx(y_td, abs=1e-12)
+
+
+def test_flight_time_with_the_apex_exactly_at_touchdown_height_is_its_rise_time():
+    p = tl.HopperParams()
+    assert flight_time(0.5, 0.0, 0.5, p) == 0.0  # discriminant exactly 0: allowed
+    assert flight_time(0.5, 2.0, 0.5 + 2.0**2 / (2 * p.g), p) == pytest.approx(2.0 / p.g)
+
+
+@pytest.mark.parametrize(
+    ("y_lo", "dy"),
+    [(0.3, 0.5), (np.array([0.5, 0.3]), np.array([1.0, 0.5])), (0.5, float("nan"))],
+)
+def test_flight_time_refuses_an_apex_below_touchdown(y_lo, dy):
+    """Finite but too low (disc < 0), one bad element of an array, and a non-finite speed."""
+    with pytest.raises(ParameterError, match="above the touchdown height") as info:
+        flight_time(y_lo, dy, 0.5, tl.HopperParams())
+    assert info.value.field == "dy_lo" and info.value.value is dy
+
+
+def test_apex_vertical_speed_is_torricelli_and_refuses_a_low_apex():
+    p = tl.HopperParams(g=9.7)
+    assert apex_vertical_speed(0.8, 0.45, p) == pytest.approx(np.sqrt(2 * 9.7 * 0.35))
+    assert apex_vertical_speed(0.45, 0.45, p) == 0.0
+    with pytest.raises(ParameterError, match="at least the CoM height") as info:
+        apex_vertical_speed(0.4, 0.45, p)
+    assert (info.value.field, info.value.value) == ("apex", 0.4)
