@@ -109,3 +109,15 @@ def test_apex_vertical_speed_is_torricelli_and_refuses_a_low_apex():
     with pytest.raises(ParameterError, match="at least the CoM height") as info:
         apex_vertical_speed(0.4, 0.45, p)
     assert (info.value.field, info.value.value) == ("apex", 0.4)
+
+
+def test_stance_boundary_stores_read_only_float_arrays():
+    b = tl.StanceBoundary([1, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], "consistent")
+    for v in (b.start, b.end):
+        assert v.dtype == np.float64 and not v.flags.writeable
+
+
+@pytest.mark.parametrize("convention", ["consistent", "paper"])
+def test_stance_boundary_keeps_its_convention(params, convention):
+    b = tl.stance_boundary(tl.nominal_touchdown(params), params, convention=convention)
+    assert b.convention == convention
