@@ -12,13 +12,15 @@ def params():
 
 # Every parameter away from 1 and off the defaults: at m = I_b = 1 a division by the mass
 # or the inertia and a multiplication by it give the same number, so they test nothing.
-ODD_HOPPER = tl.HopperParams(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+# (Built in the fixture, not at import: mutmut checks its set-up by failing every trajlib
+# call, and a conftest that cannot be imported stops the whole run.)
+ODD_HOPPER = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
 
 
 @pytest.fixture(scope="session", params=["default", "odd"])
 def any_hopper(request):
     """The default hopper, then one with no unit parameters (:data:`ODD_HOPPER`)."""
-    return tl.HopperParams() if request.param == "default" else ODD_HOPPER
+    return tl.HopperParams(**(ODD_HOPPER if request.param == "odd" else {}))
 
 
 @pytest.fixture(scope="session")
