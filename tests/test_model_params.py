@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import trajlib as tl
+from trajlib.model.boundary import stance_boundary_arrays
 from trajlib.model.errors import ParameterError
 from trajlib.model.placement import apex_vertical_speed, flight_time
 
@@ -97,9 +98,10 @@ def test_flight_time_with_the_apex_exactly_at_touchdown_height_is_its_rise_time(
 )
 def test_flight_time_refuses_an_apex_below_touchdown(y_lo, dy):
     """Finite but too low (disc < 0), one bad element of an array, and a non-finite speed."""
-    with pytest.raises(ParameterError, match="above the touchdown height") as info:
+    with pytest.raises(ParameterError) as info:
         flight_time(y_lo, dy, 0.5, tl.HopperParams())
     assert info.value.field == "dy_lo" and info.value.value is dy
+    assert info.value.reason == "must carry the CoM above the touchdown height"
 
 
 def test_apex_vertical_speed_is_torricelli_and_refuses_a_low_apex():
@@ -121,3 +123,27 @@ def test_stance_boundary_stores_read_only_float_arrays():
 def test_stance_boundary_keeps_its_convention(params, convention):
     b = tl.stance_boundary(tl.nominal_touchdown(params), params, convention=convention)
     assert b.convention == convention
+
+
+@pytest.mark.parametrize("side", ["start", "end"])
+def test_stance_boundary_refuses_a_wrong_shape_or_a_non_finite_state(side):
+    good = [0.5, 0.1, -2.0, 0.3, 0.0, 0.0]
+    with pytest.raises(ParameterError) as info:
+        tl.StanceBoundary(**{"start": good, "end": good, side: good[:5]}, convention="paper")
+    assert (info.value.field, info.value.value) == (f"boundary.{side}", (5,))
+    assert info.value.reason == "is expected to have shape (6,)"
+    bad = [0.5, np.nan, -2.0, 0.3, 0.0, 0.0]
+    with pytest.raises(ParameterError) as info:
+        tl.StanceBoundary(**{"start": good, "end": good, side: bad}, convention="paper")
+    assert info.value.field == f"boundary.{side}" and info.value.reason == "must be finite"
+    np.testing.assert_array_equal(info.value.value, bad)
+
+
+def test_vectorised_boundary_defaults_to_the_consistent_convention(params):
+    """Reference: the scalar map with the convention named explicitly."""
+    td = tl.nominal_touchdown(params)
+    gait = tl.GaitTarget()
+    start, end = stance_boundary_arrays(td.gamma, td.dx, td.dy, params, gait.dx, gait.apex)
+    ref = tl.stance_boundary(td, params, gait, convention="consistent")
+    np.testing.assert_allclose(start, ref.start, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(end, ref.end, rtol=1e-14, atol=1e-15)
