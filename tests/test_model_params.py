@@ -147,3 +147,45 @@ def test_vectorised_boundary_defaults_to_the_consistent_convention(params):
     ref = tl.stance_boundary(td, params, gait, convention="consistent")
     np.testing.assert_allclose(start, ref.start, rtol=1e-14, atol=1e-15)
     np.testing.assert_allclose(end, ref.end, rtol=1e-14, atol=1e-15)
+
+
+def test_paper_convention_is_the_leg_at_rest_length_with_its_contact_speed(params):
+    """Reference: l̇ = v·e_l with e_l = (−sin γ, cos γ); γ̇ = l̈ = γ̈ = 0 at both ends, the
+    liftoff mirrored (γ_lo = −γ + δ, l̇_lo = −l̇_td)."""
+    gamma, dx, dy = np.array([0.05, 0.09, 0.12]), np.array([0.3, 0.4, 0.5]), -2.4
+    shift = np.array([0.0, 0.01, -0.02])
+    start, end = stance_boundary_arrays(
+        gamma, dx, dy, params, 0.4, 0.8, convention="paper", liftoff_shift=shift
+    )
+    dl = -dx * np.sin(gamma) + dy * np.cos(gamma)
+    zero = np.zeros(3)
+    np.testing.assert_allclose(start, [np.full(3, params.l0), gamma, dl, zero, zero, zero])
+    np.testing.assert_allclose(end, [np.full(3, params.l0), shift - gamma, -dl, zero, zero, zero])
+
+
+@pytest.mark.parametrize("convention", ["consistent", "paper"])
+@pytest.mark.parametrize("vary", ["gamma", "dx", "dy", "gait_dx", "shift"])
+def test_vectorised_boundary_broadcasts_like_the_scalar_map(params, convention, vary):
+    """Reference: the scalar map, one point at a time, with one argument an array."""
+    args = {"gamma": 0.09, "dx": 0.4, "dy": -2.43, "gait_dx": 0.4, "shift": 0.0}
+    values = {"gamma": [0.06, 0.1], "dx": [0.3, 0.5], "dy": [-2.6, -2.3],
+              "gait_dx": [0.3, 0.5], "shift": [-0.01, 0.02]}[vary]  # fmt: skip
+    a = args | {vary: np.array(values)}
+    start, end = stance_boundary_arrays(
+        a["gamma"], a["dx"], a["dy"], params, a["gait_dx"], 0.8, convention, a["shift"]
+    )
+    assert start.shape == end.shape == (6, 2)
+    for i, v in enumerate(values):
+        p = args | {vary: v}
+        s, e = stance_boundary_arrays(
+            p["gamma"], p["dx"], p["dy"], params, p["gait_dx"], 0.8, convention, p["shift"]
+        )
+        np.testing.assert_allclose(start[:, i], s, rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(end[:, i], e, rtol=1e-14, atol=1e-15)
+
+
+def test_unknown_convention_is_refused_with_the_choices(params):
+    with pytest.raises(tl.ConventionError) as info:
+        stance_boundary_arrays(0.09, 0.4, -2.4, params, 0.4, 0.8, convention="mirror")
+    assert (info.value.field, info.value.value) == ("convention", "mirror")
+    assert info.value.reason == "must be one of ('consistent', 'paper')"

@@ -174,9 +174,10 @@ def stance_boundary_arrays(
     gamma, shift = np.asarray(gamma, dtype=float), np.asarray(liftoff_shift, dtype=float)
     gamma_lo = shift - gamma
     if convention == "paper":
-        start = flat_state_at_contact(gamma, dx, dy, params)
-        dl = start[2]
-        start, end = np.zeros_like(start), np.zeros_like(start)
+        # every argument broadcasts, as in the consistent branch (gait_dx is unused here)
+        shape = np.broadcast_shapes(gamma_lo.shape, np.shape(dx), np.shape(dy), np.shape(gait_dx))
+        dl = flat_state_at_contact(gamma, dx, dy, params)[2]
+        start, end = np.zeros((6, *shape)), np.zeros((6, *shape))
         start[0], start[1], start[2] = params.l0, gamma, dl
         end[0], end[1], end[2] = params.l0, gamma_lo, -dl
         return start, end
