@@ -189,3 +189,13 @@ def test_unknown_convention_is_refused_with_the_choices(params):
         stance_boundary_arrays(0.09, 0.4, -2.4, params, 0.4, 0.8, convention="mirror")
     assert (info.value.field, info.value.value) == ("convention", "mirror")
     assert info.value.reason == "must be one of ('consistent', 'paper')"
+
+
+def test_actuator_force_is_newton_along_the_leg_less_spring_and_damper(any_hopper):
+    """Reference: m(l̈ − l γ̇² + g cos γ) = F_act + k(l0 − l) − c l̇, along the leg."""
+    p = any_hopper
+    rng = np.random.default_rng(11)
+    Y = np.vstack([rng.uniform(0.3, 0.5, 7), rng.uniform(-0.4, 0.4, 7), rng.normal(size=(4, 7))])
+    l, g, dl, dg, ddl, _ = Y
+    ref = p.m * (ddl - l * dg**2 + p.g * np.cos(g)) - p.k * (p.l0 - l) + p.c * dl
+    np.testing.assert_allclose(tl.actuator_force(Y, p), ref, rtol=1e-12, atol=1e-12)
