@@ -13,6 +13,7 @@ import pytest
 import trajlib as tl
 from trajlib.model.boundary import stance_boundary_arrays
 from trajlib.model.errors import ParameterError
+from trajlib.model.params import real_array
 from trajlib.model.placement import apex_vertical_speed, flight_time
 
 
@@ -199,3 +200,46 @@ def test_actuator_force_is_newton_along_the_leg_less_spring_and_damper(any_hoppe
     l, g, dl, dg, ddl, _ = Y
     ref = p.m * (ddl - l * dg**2 + p.g * np.cos(g)) - p.k * (p.l0 - l) + p.c * dl
     np.testing.assert_allclose(tl.actuator_force(Y, p), ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "value",
+    [
+        np.array([1.0, np.nan]),
+        np.array([[0.0], [np.inf]]),
+        [1.0, float("nan")],
+        float("-inf"),
+        np.array([1, 2], dtype=np.complex128),
+        np.array([True, False]),
+        ["a"],
+        [[1.0, 2.0], [3.0]],
+    ],
+)
+def test_real_array_refusals_name_the_field_and_keep_the_value(value):
+    with pytest.raises(ParameterError) as info:
+        real_array("times", value)
+    assert info.value.field == "times"
+    if isinstance(value, list) and info.value.value is not value:  # the offending element
+        assert info.value.reason == "must be a finite real number"
+        assert repr(info.value.value) in repr(value)
+    else:
+        assert info.value.value is value
+        assert info.value.reason in ("must be finite real numbers", "must be a finite real number")
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (np.array([0.5, 1.5]), [0.5, 1.5]),
+        (np.array([1, 2], dtype=np.int32), [1.0, 2.0]),
+        (np.array([0.25], dtype=np.float32), [0.25]),
+        ([1, 2.5], [1.0, 2.5]),
+        ((3,), [3.0]),
+        (2.0, 2.0),
+        (7, 7.0),
+    ],
+)
+def test_real_array_returns_float64_of_the_same_values(value, expected):
+    out = real_array("times", value)
+    assert out.dtype == np.float64
+    np.testing.assert_array_equal(out, expected)
