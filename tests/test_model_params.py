@@ -243,3 +243,25 @@ def test_real_array_returns_float64_of_the_same_values(value, expected):
     out = real_array("times", value)
     assert out.dtype == np.float64
     np.testing.assert_array_equal(out, expected)
+
+
+class _NoArray:
+    """An object NumPy cannot turn into an array."""
+
+    def __array__(self, *args, **kwargs):
+        raise TypeError("no array here")
+
+
+@pytest.mark.parametrize(
+    ("value", "reason"),
+    [
+        (True, "must be a finite real number"),
+        (None, "must be a finite real number"),
+        (10**400, "must be a finite real number"),
+        (_NoArray(), "must be finite real numbers"),
+    ],
+)
+def test_real_array_refuses_scalars_that_are_not_finite_reals(value, reason):
+    with pytest.raises(ParameterError) as info:
+        real_array("psi0", value)
+    assert (info.value.field, info.value.value, info.value.reason) == ("psi0", value, reason)
