@@ -265,3 +265,12 @@ def test_real_array_refuses_scalars_that_are_not_finite_reals(value, reason):
     with pytest.raises(ParameterError) as info:
         real_array("psi0", value)
     assert (info.value.field, info.value.value, info.value.reason) == ("psi0", value, reason)
+
+
+def test_real_array_reads_object_arrays_element_by_element():
+    out = real_array("times", np.array([[1, 2.5]], dtype=object))
+    assert out.dtype == np.float64 and out.shape == (1, 2)
+    np.testing.assert_array_equal(out, [[1.0, 2.5]])
+    with pytest.raises(ParameterError) as info:
+        real_array("times", np.array([1.0, None], dtype=object))
+    assert (info.value.field, info.value.value) == ("times", None)
