@@ -274,3 +274,11 @@ def test_real_array_reads_object_arrays_element_by_element():
     with pytest.raises(ParameterError) as info:
         real_array("times", np.array([1.0, None], dtype=object))
     assert (info.value.field, info.value.value) == ("times", None)
+
+
+def test_real_array_refuses_a_list_numpy_cannot_lay_out():
+    value = [np.zeros((2, 2)), np.zeros((2, 3))]  # ragged in its second dimension
+    with pytest.raises(ParameterError) as info:
+        real_array("times", value)
+    assert (info.value.field, info.value.value) == ("times", value)
+    assert info.value.reason == "must be finite real numbers"
