@@ -28,7 +28,6 @@ import argparse
 import contextlib
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import trajlib as tl  # noqa: E402
-from jobs.study import serve, service_client, source_errors  # noqa: E402
+from jobs.study import serve, service_client, source_errors, timed  # noqa: E402
 from trajlib.sim import (  # noqa: E402
     BVPController,
     LibraryController,
@@ -52,21 +51,11 @@ DEADLINE = 1.0  # s: no answer is discarded as late, so every plan is the librar
 MS = 1e3
 
 
-def _timed(hook, times: list):
-    def run(obs):
-        t0 = time.perf_counter()
-        out = hook(obs)
-        times.append(time.perf_counter() - t0)
-        return out
-
-    return run
-
-
 def _run(ctl, lib: tl.StanceLibrary, hops: int, seed: int) -> dict[str, list[float]]:
     """Simulate ``hops`` hops; the hook times (s) and the controller's stance log."""
     td, lo = [], []
-    ctl.on_touchdown = _timed(ctl.on_touchdown, td)
-    ctl.on_liftoff = _timed(ctl.on_liftoff, lo)
+    ctl.on_touchdown = timed(ctl.on_touchdown, td)
+    ctl.on_liftoff = timed(ctl.on_liftoff, lo)
     noise = NoiseModel().scaled(NOISE_LEVEL)
     rec = simulate(ctl, lib.params, SimConfig(hops=hops), noise, seed)
     stance = [s for s in ctl.solves if s["kind"] == "stance"]

@@ -86,6 +86,7 @@ __all__ = [
     "run_one",
     "run_all",
     "serve",
+    "timed",
     "ServiceStartError",
     "wilson",
     "aggregate",
@@ -289,7 +290,9 @@ def service_client(url: str, deadline: float, stack: contextlib.ExitStack):
     return client
 
 
-def _timed(hook, times: list):
+def timed(hook, times: list):
+    """``hook`` wrapped to append its wall time per call (s) to ``times``."""
+
     def run(obs):
         t0 = time.perf_counter()
         out = hook(obs)
@@ -318,8 +321,8 @@ def run_one(spec: RunSpec) -> RunResult:
         else:
             ctl = PDController(nominal)
         times = {"touchdown": [], "liftoff": []}
-        ctl.on_touchdown = _timed(ctl.on_touchdown, times["touchdown"])
-        ctl.on_liftoff = _timed(ctl.on_liftoff, times["liftoff"])
+        ctl.on_touchdown = timed(ctl.on_touchdown, times["touchdown"])
+        ctl.on_liftoff = timed(ctl.on_liftoff, times["liftoff"])
         config = SimConfig(hops=spec.hops, terrain=spec.mismatch.terrain(spec.seed))
         noise = NoiseModel().scaled(spec.noise_level)
         rec = simulate(ctl, spec.mismatch.plant(nominal), config, noise, spec.seed)
