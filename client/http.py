@@ -47,6 +47,7 @@ import httpx
 import numpy as np
 
 import trajlib as tl
+from trajlib.model.params import real
 
 from .protocol import API_PREFIX, PROBLEMS, slug_of
 
@@ -401,9 +402,15 @@ def _retry_wait(attempt: int, backoff: float, response: httpx.Response | None) -
 
 
 class _Client:
-    """What both clients hold: the retry policy, an httpx client and the codec."""
+    """What both clients hold: the retry policy, an httpx transport and the codec.
 
-    _HTTP: type = httpx.Client
+    Requests go straight to the transport (``handle_request``, httpx's public transport
+    interface), past ``httpx.Client``'s cookie, auth, redirect and event-hook layers,
+    which the service does not use: that is about 300 Python calls less per query. The
+    transport keeps the connection pool (one kept-alive connection per thread of use).
+    """
+
+    _TRANSPORT: type = httpx.HTTPTransport
 
     def __init__(
         self,
@@ -415,10 +422,34 @@ class _Client:
         transport=None,
     ):
         self.retries, self.backoff = int(retries), float(backoff)
-        self._http = self._HTTP(
-            base_url=base_url, timeout=httpx.Timeout(timeout), transport=transport
-        )
+        self.base_url = httpx.URL(str(base_url).rstrip("/"))
+        if self.base_url.scheme not in ("http", "https") or not self.base_url.host:
+            raise tl.ParameterError("base_url", str(base_url), "must be an http(s) URL")
+        self.timeout = timeout
+        self._transport = self._TRANSPORT() if transport is None else transport
+        self._urls: dict[str, httpx.URL] = {}
         self._codec = _Codec()
+
+    @property
+    def timeout(self) -> float:
+        """Timeout of every request (connect, read, write and pool), s."""
+        return self._timeout
+
+    @timeout.setter
+    def timeout(self, value: float) -> None:
+        seconds = real("timeout", value)
+        if not seconds > 0:
+            raise tl.ParameterError("timeout", value, "must be > 0 s")
+        self._timeout = seconds
+        self._extensions = {"timeout": httpx.Timeout(seconds).as_dict()}
+
+    def _build(self, method: str, path: str, content: str | None, headers) -> httpx.Request:
+        url = self._urls.get(path)
+        if url is None:
+            url = self._urls[path] = httpx.URL(str(self.base_url) + path)
+        return httpx.Request(
+            method, url, content=content, headers=headers, extensions=self._extensions
+        )
 
 
 class ServiceLookup(_Client):
@@ -435,7 +466,8 @@ class ServiceLookup(_Client):
     backoff : float
         First wait between attempts, s.
     transport : httpx.BaseTransport, optional
-        A custom transport (tests use a live server instead).
+        A custom transport; default an ``httpx.HTTPTransport`` (one connection pool).
+        Requests are sent straight to it (see ``_Client``).
 
     Examples
     --------
@@ -451,15 +483,23 @@ class ServiceLookup(_Client):
         self.close()
 
     def close(self) -> None:
-        self._http.close()
+        self._transport.close()
+
+    def _send(self, method: str, path: str, content=None, headers=None) -> httpx.Response:
+        response = self._transport.handle_request(self._build(method, path, content, headers))
+        try:
+            response.read()
+        finally:
+            response.close()
+        return response
 
     def _request(self, method: str, path: str, body: dict | None = None) -> Any:
         content, headers = _encode(body)
         for attempt in range(self.retries + 1):
             try:
-                response = self._http.request(method, path, content=content, headers=headers)
+                response = self._send(method, path, content, headers)
             except httpx.TransportError as exc:
-                response = _transport_failed(exc, attempt, self.retries, self._http.base_url)
+                response = _transport_failed(exc, attempt, self.retries, self.base_url)
             if _final(response, attempt, self.retries):
                 return _answer(response)
             time.sleep(_retry_wait(attempt, self.backoff, response))
@@ -477,7 +517,7 @@ class ServiceLookup(_Client):
     def ready(self) -> bool:
         """Whether the service answers /readyz with 200 (no retries)."""
         try:
-            return self._http.get("/readyz").status_code == 200
+            return self._send("GET", "/readyz").status_code == 200
         except httpx.HTTPError:
             return False
 
@@ -568,7 +608,7 @@ class AsyncServiceLookup(_Client):
     (the batch, trajectory and flight calls are on the sync client).
     """
 
-    _HTTP = httpx.AsyncClient
+    _TRANSPORT = httpx.AsyncHTTPTransport
 
     async def __aenter__(self) -> AsyncServiceLookup:
         return self
@@ -577,15 +617,24 @@ class AsyncServiceLookup(_Client):
         await self.aclose()
 
     async def aclose(self) -> None:
-        await self._http.aclose()
+        await self._transport.aclose()
+
+    async def _send(self, method: str, path: str, content=None, headers=None) -> httpx.Response:
+        request = self._build(method, path, content, headers)
+        response = await self._transport.handle_async_request(request)
+        try:
+            await response.aread()
+        finally:
+            await response.aclose()
+        return response
 
     async def _request(self, method: str, path: str, body: dict | None = None) -> Any:
         content, headers = _encode(body)
         for attempt in range(self.retries + 1):
             try:
-                response = await self._http.request(method, path, content=content, headers=headers)
+                response = await self._send(method, path, content, headers)
             except httpx.TransportError as exc:
-                response = _transport_failed(exc, attempt, self.retries, self._http.base_url)
+                response = _transport_failed(exc, attempt, self.retries, self.base_url)
             if _final(response, attempt, self.retries):
                 return _answer(response)
             await asyncio.sleep(_retry_wait(attempt, self.backoff, response))

@@ -276,17 +276,13 @@ def service_client(url: str, deadline: float, stack: contextlib.ExitStack):
 
     The library's metadata (GET /v1/library, ~10 kB, and the connection set-up) is
     fetched under :data:`SETUP_TIMEOUT`; only then is the timeout cut to the deadline.
-    ``ServiceLookup`` has one timeout for every request, so this sets its httpx
-    client's (``_http``): the client has no public way to change it.
     """
-    import httpx
-
     from client.http import ServiceLookup
 
     # no retries: a retry waits longer than the deadline; the controller falls back instead
     client = stack.enter_context(ServiceLookup(url, timeout=SETUP_TIMEOUT, retries=0))
     client.library_info()
-    client._http.timeout = httpx.Timeout(deadline)
+    client.timeout = deadline
     return client
 
 

@@ -24,6 +24,7 @@ from client.http import (
     OutsideGrid,
     ProblemError,
     ServiceLookup,
+    ServiceTimeout,
     ServiceUnreachable,
     SolveFailed,
     UnconvergedCell,
@@ -368,6 +369,35 @@ def test_stopped_service_gives_connect_error_after_bounded_retries(tiny_library)
             c.query(GOOD)
         elapsed = time.monotonic() - t0
     assert 0.15 <= elapsed < 5.0  # waited 0.05 + 0.1 s between attempts, and no longer
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"timeout": 0.0}, "timeout"),
+        ({"timeout": float("nan")}, "timeout"),
+        ({"timeout": "1"}, "timeout"),
+        ({"base_url": "127.0.0.1:8000"}, "base_url"),
+        ({"base_url": "ftp://127.0.0.1"}, "base_url"),
+    ],
+)
+def test_client_refuses_bad_settings(kwargs, field):
+    args = {"base_url": "http://127.0.0.1:8000", **kwargs}
+    with pytest.raises(tl.ParameterError) as err:
+        ServiceLookup(args.pop("base_url"), **args)
+    assert err.value.field == field
+
+
+def test_a_timeout_shorter_than_the_answer_raises_service_timeout(live):
+    _, url = live
+    # The timeout is the per-request setting the study cuts to its deadline.
+    with ServiceLookup(url, timeout=5.0, retries=0) as c:
+        assert c.query(GOOD).trajectory.duration > 0
+        c.timeout = 1e-6
+        with pytest.raises(ServiceTimeout):
+            c.query(GOOD)
+        c.timeout = 5.0
+        assert c.query(GOOD).trajectory.duration > 0  # the client is still usable
 
 
 def test_cli_usage_errors_exit_3():
