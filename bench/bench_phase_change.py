@@ -9,7 +9,8 @@ times, and prints medians over the runs of the per-run medians:
 
 - the library controller's query through HTTP (``source_time`` of its library-served
   touchdowns: request, server, transport, parse and the rebuilt trajectory);
-- the online BVP controller's stance solve (``solver_time``);
+- the online BVP controller's stance solve (``solver_time``) of the library's own
+  problem (its cost, as the library controller's online fallback solves it);
 - each controller's whole touchdown hook (δ search, plan, guard, sampling) and liftoff
   hook (both plan the flight in closed form, in process);
 
@@ -39,6 +40,7 @@ import trajlib as tl  # noqa: E402
 from jobs.study import serve, service_client, source_errors, timed  # noqa: E402
 from trajlib.sim import (  # noqa: E402
     BVPController,
+    BVPControllerConfig,
     LibraryController,
     LibraryControllerConfig,
     SimConfig,
@@ -71,6 +73,7 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
     lib = tl.read_library(library)
     gait = tl.GaitTarget(dx=lib.constants["gait_dx"], apex=lib.constants["gait_apex"])
     cfg = LibraryControllerConfig.from_library(lib, deadline=DEADLINE)
+    bvp_config = BVPControllerConfig(cost=cfg.cost)  # the same problem as the library's
     runs: dict[str, list[float]] = {
         k: [] for k in ("query", "lib_td", "lib_lo", "solve", "bvp_td", "bvp_lo")
     }
@@ -91,7 +94,7 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
                 counts["queries"] += len(served)
                 counts["library_plans"] += ctl.sources["library"]
                 counts["touchdowns"] += len(r["td"])
-                b = _run(BVPController(lib.params, gait), lib, hops, seed)
+                b = _run(BVPController(lib.params, gait, bvp_config), lib, hops, seed)
                 runs["solve"].append(_median_ms([s["solver_time"] for s in b["stance"]]))
                 runs["bvp_td"].append(_median_ms(b["td"]))
                 runs["bvp_lo"].append(_median_ms(b["lo"]))

@@ -5,7 +5,8 @@
 2. Starts ``hopper-serve`` on a free loopback port as a subprocess and waits for /readyz.
 3. Runs the library controller through HTTP for ``--hops`` hops, noise-free and at
    noise level ``--noise`` for each of ``--seeds``; then the Raibert PD and the online
-   BVP controller on the same seeds (a process pool of ``--workers``).
+   BVP controller, solving the library's own problem (its cost), on the same seeds (a
+   process pool of ``--workers``).
 4. Prints one comparison table: the jerk metrics (the paper's at touchdown and liftoff,
    the jumps at the phase changes, in phase), peak hip torque and leg force,
    touchdown-angle error, apex height and speed tracking, |ψ|, time per phase change,
@@ -445,7 +446,14 @@ def main(argv: list[str] | None = None) -> int:
 
     exit_on_sigterm()
     conditions = [(0.0, 0)] + [(args.noise, s) for s in args.seeds]
-    common = {"hops": args.hops, "library": str(args.library), "deadline": args.deadline}
+    # The BVP controller solves the library's own problem (its ρ_u): the in-phase jerk
+    # criterion then compares the lookup with the solve it replaces (docs/simulator.md).
+    common = {
+        "hops": args.hops,
+        "library": str(args.library),
+        "deadline": args.deadline,
+        "bvp_cost": "library",
+    }
     service = {}
     try:
         with contextlib.ExitStack() as stack:

@@ -63,6 +63,7 @@ import numpy as np
 import trajlib as tl
 from trajlib.sim import (
     BVPController,
+    BVPControllerConfig,
     LibraryController,
     LibraryControllerConfig,
     NoiseModel,
@@ -100,6 +101,7 @@ EXIT_MISSING_EXTRA = 5
 EXIT_SERVICE = 6
 
 CONTROLLERS = ("pd", "bvp", "library")
+BVP_COSTS = ("paper", "library")  # the online BVP controller's cost (RunSpec.bvp_cost)
 MISMATCH_KINDS = ("none", "mass", "stiffness", "terrain")
 DEFAULT_LIBRARY = Path("out/library/default.h5")
 DEFAULT_HOPS = 50
@@ -194,6 +196,10 @@ class RunSpec:
         The library file (the local source; the library controller's online problem).
     deadline : float
         The library controller's deadline and the HTTP client's timeout, s.
+    bvp_cost : {"paper", "library"}
+        The online BVP controller's stance cost: the paper's pure jerk (``StanceCost()``),
+        or the library's own (its effort weight ρ_u), so that library and BVP solve the
+        same problem and their difference is the lookup's alone.
     keep_record : bool
         Return the :class:`trajlib.SimRecord` too (the demo's figures).
     """
@@ -207,6 +213,7 @@ class RunSpec:
     url: str | None = None
     library: str | None = None
     deadline: float = DEFAULT_DEADLINE
+    bvp_cost: str = "paper"
     keep_record: bool = False
 
     @property
@@ -258,6 +265,15 @@ def _library_controller(spec: RunSpec, stack: contextlib.ExitStack) -> LibraryCo
         cfg,
         source_errors=source_errors(),
     )
+
+
+def _bvp_controller(spec: RunSpec, nominal: tl.HopperParams) -> BVPController:
+    if spec.bvp_cost == "paper":
+        return BVPController(nominal)
+    if spec.bvp_cost != "library" or spec.library is None:
+        raise ValueError(f"bvp_cost {spec.bvp_cost!r} needs one of {BVP_COSTS} and a library")
+    cost = LibraryControllerConfig.from_library(cached_library(spec.library)[0]).cost
+    return BVPController(nominal, config=BVPControllerConfig(cost=cost))
 
 
 def source_errors() -> dict:
@@ -313,7 +329,7 @@ def run_one(spec: RunSpec) -> RunResult:
         if spec.controller == "library":
             ctl = _library_controller(spec, stack)
         elif spec.controller == "bvp":
-            ctl = BVPController(nominal)
+            ctl = _bvp_controller(spec, nominal)
         else:
             ctl = PDController(nominal)
         times = {"touchdown": [], "liftoff": []}
@@ -796,6 +812,12 @@ def _parser() -> OneLineParser:
         default=DEFAULT_DEADLINE,
         help="library controller deadline and HTTP timeout, s",
     )
+    p.add_argument(
+        "--bvp-cost",
+        choices=BVP_COSTS,
+        default="paper",
+        help="the online BVP controller's cost: the paper's pure jerk, or the library's",
+    )
     p.add_argument("--workers", "-j", type=int, default=os.cpu_count() or 1, help="local processes")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler address")
     p.add_argument("--out", type=Path, default=Path("out/study"), help="output directory")
@@ -819,6 +841,7 @@ def plan_runs(args, url: str | None) -> list[RunSpec]:
         "url": url,
         "library": str(args.library),
         "deadline": args.deadline,
+        "bvp_cost": args.bvp_cost,
     }
     specs = []
     for c in args.controllers:

@@ -80,12 +80,27 @@ def test_terrain_steps_and_mismatch_are_validated():
         ["--hops", "-3"],
         ["--scheduler", "tcp://h:1", "--source", "http"],
         ["--library", "/no/such/library.h5"],
+        ["--bvp-cost", "mpc"],
     ],
 )
 def test_bad_options_are_one_line_and_exit_3(argv, tmp_path, capsys):
     assert study.main([*argv, "--out", str(tmp_path)]) == study.EXIT_USAGE
     err = capsys.readouterr().err.strip()
     assert err.startswith("hopper-study: error:") and "\n" not in err
+
+
+def test_the_bvp_controller_solves_the_paper_or_the_library_cost():
+    path, _ = default_library()
+    lib = tl.read_library(path)
+    rho_u = lib.grid_spec["cost"]["rho_u"]
+    assert rho_u > 0  # the default library's effort weight, which the paper's cost lacks
+    nominal = tl.HopperParams()
+    spec = study.RunSpec("bvp", 0.0, 0, hops=1, library=str(path))
+    assert study._bvp_controller(spec, nominal).cfg.cost == tl.StanceCost()
+    spec = study.RunSpec("bvp", 0.0, 0, hops=1, library=str(path), bvp_cost="library")
+    assert study._bvp_controller(spec, nominal).cfg.cost.rho_u == rho_u
+    with pytest.raises(ValueError, match="bvp_cost"):
+        study._bvp_controller(study.RunSpec("bvp", 0.0, 0, bvp_cost="mpc"), nominal)
 
 
 def test_smoke_study_through_http(tmp_path):
