@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass
+from functools import reduce
 
 import numpy as np
 
@@ -223,7 +224,7 @@ def serve_nodes(
     else:
         interior = (s > TIME_TOLERANCE) & (s < 1 - TIME_TOLERANCE)
         margins = margins_from_extremes(extremes("stance", ch, p, interior), p)
-    passed = ~np.any(np.stack(list(margins.values())) < 0, axis=0)  # NaN: unchecked
+    passed = ~(reduce(np.fmin, margins.values()) < 0)  # NaN (unchecked) passes
     return StanceAnswer(
         duration=T,
         t=s * T[:, None],

@@ -70,11 +70,15 @@ def integrate_attitude_nodes(
     """
     fa, fb, da, db = f[..., :-1], f[..., 1:], df[..., :-1], df[..., 1:]
     d_rate = h / 2 * (fa + fb) + h**2 / 12 * (da - db)
-    zero = np.zeros(f.shape[:-1] + (1,))
-    rate = np.concatenate([zero, np.cumsum(d_rate, axis=-1)], axis=-1) + rate0[..., None]
+    rate = np.empty(f.shape)
+    rate[..., 0] = 0.0
+    np.cumsum(d_rate, axis=-1, out=rate[..., 1:])
+    rate += rate0[..., None]
     # ∫₀ʰ (h − τ) f dτ of the cubic Hermite f: h²(7 f_a + 3 f_b)/20 + h³(f'_a/20 − f'_b/30).
     d_pos = h * rate[..., :-1] + h**2 * (7 * fa + 3 * fb) / 20 + h**3 * (da / 20 - db / 30)
-    pos = np.concatenate([zero, np.cumsum(d_pos, axis=-1)], axis=-1)
+    pos = np.empty(f.shape)
+    pos[..., 0] = 0.0
+    np.cumsum(d_pos, axis=-1, out=pos[..., 1:])
     return pos, rate
 
 

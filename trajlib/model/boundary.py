@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .coords import cartesian_to_polar
+from .coords import polar_rates
 from .errors import ConventionError, ParameterError
 from .flatness import stance_accelerations
 from .params import GaitTarget, HopperParams, check_finite
@@ -102,12 +102,10 @@ def flat_state_at_contact(gamma, dx, dy, params: HopperParams):
         the accelerations of the unforced stance dynamics.
     """
     gamma = np.asarray(gamma, dtype=float)
-    l = np.full(np.broadcast_shapes(gamma.shape, np.shape(dx), np.shape(dy)), params.l0)
-    x, y = -l * np.sin(gamma), l * np.cos(gamma)
-    _, _, dl, dgam = cartesian_to_polar(x, y, dx, dy)
-    ddl, ddgam = stance_accelerations(l, gamma, dl, dgam, 0.0, 0.0, params)
-    out = np.empty((6,) + l.shape)
-    out[0], out[1], out[2], out[3], out[4], out[5] = l, gamma, dl, dgam, ddl, ddgam
+    out = np.empty((6,) + np.broadcast_shapes(gamma.shape, np.shape(dx), np.shape(dy)))
+    out[0], out[1] = params.l0, gamma
+    out[2], out[3] = polar_rates(out[0], out[1], dx, dy)
+    out[4], out[5] = stance_accelerations(out[0], out[1], out[2], out[3], 0.0, 0.0, params)
     return out
 
 
@@ -187,10 +185,10 @@ def stance_boundary_arrays(
         gamma.shape, np.shape(dx), np.shape(dy), np.shape(gait_dx), dy_lo.shape
     )
 
-    def pair(a, b):
-        return np.stack([np.broadcast_to(a, shape), np.broadcast_to(b, shape)])
-
-    both = flat_state_at_contact(pair(gamma, gamma_lo), pair(dx, gait_dx), pair(dy, dy_lo), params)
+    pairs = np.empty((3, 2, *shape))  # (γ, ẋ, ẏ) × (touchdown, liftoff)
+    pairs[0, 0], pairs[0, 1], pairs[1, 0], pairs[1, 1] = gamma, gamma_lo, dx, gait_dx
+    pairs[2, 0], pairs[2, 1] = dy, dy_lo
+    both = flat_state_at_contact(pairs[0], pairs[1], pairs[2], params)
     return both[:, 0], both[:, 1]
 
 

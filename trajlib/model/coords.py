@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["polar_to_cartesian", "cartesian_to_polar"]
+__all__ = ["polar_to_cartesian", "cartesian_to_polar", "polar_rates"]
 
 
 def polar_to_cartesian(l, gamma, dl, dgamma):
@@ -55,7 +55,27 @@ def cartesian_to_polar(x, y, dx, dy):
     """
     l = np.hypot(x, y)
     gamma = np.arctan2(-x, y)
-    s, c = np.sin(gamma), np.cos(gamma)
-    dl = -dx * s + dy * c
-    dgamma = -(dx * c + dy * s) / l
+    dl, dgamma = polar_rates(l, gamma, dx, dy)
     return l, gamma, dl, dgamma
+
+
+def polar_rates(l, gamma, dx, dy):
+    """Leg rates from the CoM velocity, at a known leg length and angle.
+
+    Parameters
+    ----------
+    l : array_like
+        Leg length, m (> 0).
+    gamma : array_like
+        Leg angle from the vertical, rad.
+    dx, dy : array_like
+        CoM velocity, m/s.
+
+    Returns
+    -------
+    dl, dgamma : ndarray
+        l̇ = −ẋ sin γ + ẏ cos γ (m/s) and γ̇ = −(ẋ cos γ + ẏ sin γ)/l (rad/s): the
+        velocity part of :func:`cartesian_to_polar`.
+    """
+    s, c = np.sin(gamma), np.cos(gamma)
+    return -dx * s + dy * c, -(dx * c + dy * s) / l

@@ -13,7 +13,6 @@ the uniform grid alone slipped in simulation at |T|/N = 0.78 → 0.8 with N = 0.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from functools import partial
 
 import numpy as np
 
@@ -134,20 +133,26 @@ def extremes(
     if np.shape(N)[-1] == 0:  # nothing to check
         return {k: np.full(lead, np.nan) for k in _EXTREME_NAMES}
     if mask is None:
-        lowest, highest = partial(np.min, axis=-1), partial(np.max, axis=-1)
+
+        def lowest(x):
+            return x.min(axis=-1)
+
+        def highest(x):
+            return x.max(axis=-1)
+
         loaded = N > FRICTION_DEADBAND * p.m * p.g
     else:
 
         def lowest(x):
-            return np.min(np.where(mask, x, np.inf), axis=-1)
+            return np.where(mask, x, np.inf).min(axis=-1)
 
         def highest(x):
-            return np.max(np.where(mask, x, -np.inf), axis=-1)
+            return np.where(mask, x, -np.inf).max(axis=-1)
 
         loaded = mask & (N > FRICTION_DEADBAND * p.m * p.g)
     if phase == "stance":
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.max(np.where(loaded, np.abs(Tt) / N, 0.0), axis=-1)
+            ratio = np.where(loaded, np.abs(Tt) / N, 0.0).max(axis=-1)
         n_min = lowest(N)
     else:
         ratio, n_min = np.zeros(lead), np.zeros(lead)

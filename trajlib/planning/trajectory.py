@@ -80,6 +80,14 @@ class TrajectoryBackend(Protocol):
         """[ψ − ψ0, dψ/ds], shape (2, n)."""
 
 
+# Coefficients (rows) of the unit-interval quintic from [p0, p0', p0'', p1 − p0, p1', p1'']
+# (columns): quintic_coefficients applied to the unit vectors. The difference p1 − p0 is
+# formed first, as quintic_coefficients does: no cancellation between 10·p1 and 10·p0.
+_ENDS = np.eye(6)
+_ENDS[3, 0] = 1.0  # column 0 (p0) moves both ends: p1 = p0 + (p1 − p0)
+_UNIT_QUINTIC = quintic_coefficients(_ENDS[:3], _ENDS[3:], 1.0)
+
+
 class _Hermite:
     """Piecewise quintic Hermite interpolant of channels given (value, d/ds, d²/ds²)."""
 
@@ -90,11 +98,13 @@ class _Hermite:
         if self.nodes.ndim != 1 or self.nodes.size < 2 or np.any(h <= 0):
             raise ParameterError("nodes", nodes, "must be strictly increasing, 2 or more")
         v = np.asarray(values, dtype=float)
-        # Local variable u = (s − s_i)/h: derivatives scale by h^k.
+        # Local variable u = (s − s_i)/h: derivatives scale by h^k. The coefficients are
+        # linear in both ends' vectors: one product with the unit quintic's matrix.
         scale = h ** np.arange(3)[:, None]
-        self.coef = quintic_coefficients(
-            v[:, :, :-1] * scale[:, None, :], v[:, :, 1:] * scale[:, None, :], 1.0
-        )
+        ends = np.concatenate([v[:, :, :-1], v[:, :, 1:]])
+        ends[3] -= ends[0]
+        ends *= np.concatenate([scale, scale])[:, None, :]
+        self.coef = (_UNIT_QUINTIC @ ends.reshape(6, -1)).reshape(ends.shape)
         self.h = h
 
     def __call__(self, s: np.ndarray, order: int) -> np.ndarray:
