@@ -8,7 +8,9 @@ and every /v1 route 503 problem+json with the reason.
 
 Around the routes, outermost first: :class:`~server.observe.Observe` (metrics, one JSON
 log line, the checksum header), :class:`~server.limits.ConcurrencyLimit` (503 overloaded
-past ``max_concurrency``) and :class:`~server.limits.BodySizeLimit` (413). The lifespan
+past ``max_concurrency``), :class:`~server.limits.BodySizeLimit` (413) and
+:class:`~server.fastpath.StanceFastPath` (valid stance queries answered past FastAPI's
+routing; everything else goes on to the routes). The lifespan
 runs the reload watcher (:mod:`server.reload`) and, in a worker's main thread, answers
 SIGHUP by asking every worker to reload.
 """
@@ -29,6 +31,7 @@ from fastapi.openapi.utils import get_openapi
 import trajlib as tl
 from client.protocol import API_PREFIX, PROBLEM_JSON
 
+from .fastpath import StanceFastPath
 from .limits import BodySizeLimit, ConcurrencyLimit
 from .observe import Observe, configure_logging
 from .problems import install_handlers
@@ -184,6 +187,13 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     # Every route is a fixed path (no path parameters): a request's path is its label.
     endpoints = set(app.openapi()["paths"]) | _UNDOCUMENTED
     # add_middleware wraps: the last added is the outermost.
+    if settings.fast_path:
+        app.add_middleware(
+            StanceFastPath,
+            path=f"{API_PREFIX}/stance",
+            model=schemas.StanceQuery,
+            holder=holder,
+        )
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(
         ConcurrencyLimit,

@@ -63,6 +63,11 @@ class ServiceSettings(BaseSettings):
         description="one JSON line per request on stderr (stderr must be read: lines "
         "are dropped, not waited for, when it falls behind)",
     )
+    fast_path: bool = Field(
+        True,
+        description="answer valid POST /v1/stance library queries past FastAPI's routing "
+        "(server.fastpath); off, every request goes through the route (for comparison)",
+    )
 
 
 @lru_cache

@@ -42,6 +42,24 @@ def tiny_library(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def damaged_tiny_library(tiny_library, tmp_path_factory):
+    """The tiny library with one failed entry (corner 0,0,0) and one infeasible (2,1,1)."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    lib = tl.read_library(tiny_library)
+    rec = {k: v.copy() for k, v in lib.records.items()}
+    flat, psi, T = lib.flat.copy(), lib.psi.copy(), lib.duration.copy()
+    rec["status"][0, 0, 0] = tl.SolveStatus.TIMEOUT
+    flat[0, 0, 0], psi[0, 0, 0], T[0, 0, 0] = np.nan, np.nan, np.nan
+    rec["feasible"][2, 1, 1], rec["margin_friction"][2, 1, 1] = 0, -0.05
+    out = tmp_path_factory.mktemp("damaged") / "damaged.h5"
+    tl.write_library(out, replace(lib, records=rec, flat=flat, psi=psi, duration=T))
+    return out
+
+
 @pytest.fixture(autouse=True)
 def _restore_sigterm():
     """A job's ``main()`` called in-process installs a SIGTERM handler; keep it to its test."""

@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import httpx
@@ -86,17 +85,8 @@ def _stop(proc: subprocess.Popen) -> int:
 
 
 @pytest.fixture(scope="module")
-def damaged(tiny_library, tmp_path_factory):
-    """The tiny library with one failed entry (corner 0,0,0) and one infeasible (2,1,1)."""
-    lib = tl.read_library(tiny_library)
-    rec = {k: v.copy() for k, v in lib.records.items()}
-    flat, psi, T = lib.flat.copy(), lib.psi.copy(), lib.duration.copy()
-    rec["status"][0, 0, 0] = tl.SolveStatus.TIMEOUT
-    flat[0, 0, 0], psi[0, 0, 0], T[0, 0, 0] = np.nan, np.nan, np.nan
-    rec["feasible"][2, 1, 1], rec["margin_friction"][2, 1, 1] = 0, -0.05
-    out = tmp_path_factory.mktemp("damaged") / "damaged.h5"
-    tl.write_library(out, replace(lib, records=rec, flat=flat, psi=psi, duration=T))
-    return out
+def damaged(damaged_tiny_library):
+    return damaged_tiny_library
 
 
 @pytest.fixture(scope="module")
@@ -393,9 +383,9 @@ def test_a_timeout_shorter_than_the_answer_raises_service_timeout(live):
     # The timeout is the per-request setting the study cuts to its deadline.
     with ServiceLookup(url, timeout=5.0, retries=0) as c:
         assert c.query(GOOD).trajectory.duration > 0
-        c.timeout = 1e-6
+        c.timeout = 0.005  # a batch of 1000 points takes some 40 ms to answer
         with pytest.raises(ServiceTimeout):
-            c.query(GOOD)
+            c.answer([GOOD] * 1000, channels=("l",))
         c.timeout = 5.0
         assert c.query(GOOD).trajectory.duration > 0  # the client is still usable
 
