@@ -8,6 +8,7 @@ included, at uniformly random points of the library's grid.
 Usage::
 
     python bench/bench_service.py [--library out/library/default.h5] [--quick]
+        [--skip-fast-path] [--skip-wrk] [--json out.json]
 
 Sections (each prints a table):
 
@@ -111,10 +112,10 @@ def _free_port() -> int:
 class Server:
     """A real ``hopper-serve`` subprocess on a free loopback port."""
 
-    def __init__(self, library: Path, workers: int):
+    def __init__(self, library: Path, workers: int, env: dict | None = None):
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env = dict(os.environ, PYTHONPATH=str(REPO), **(env or {}))
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -186,6 +187,40 @@ def sequential_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
     }
 
 
+def fast_path(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
+    """The controller's query (``ServiceLookup.query``, plan nodes) and a full answer,
+    against a service with the stance fast path and one without, requests alternating."""
+    n = HTTP_REQUESTS // (4 if quick else 1)
+    pts = _points(lib, n, seed=4)
+    names = lib.axis_names
+    bodies = [json.dumps({"point": dict(zip(names, p.tolist(), strict=True))}) for p in pts]
+    times = {k: [] for k in ("query_on", "query_off", "full_on", "full_off")}
+    with (
+        Server(library, 1) as on,
+        Server(library, 1, env={"HOPPER_FAST_PATH": "0"}) as off,
+        ServiceLookup(on.url, timeout=5) as q_on,
+        ServiceLookup(off.url, timeout=5) as q_off,
+        httpx.Client(base_url=on.url, timeout=5) as h_on,
+        httpx.Client(base_url=off.url, timeout=5) as h_off,
+    ):
+        q_on.query(pts[0]), q_off.query(pts[0])
+        headers = {"content-type": "application/json"}
+        for p, body in zip(pts, bodies, strict=True):
+            for key, client in (("query_on", q_on), ("query_off", q_off)):
+                t0 = time.perf_counter()
+                client.query(p, liftoff_shift=0.01)
+                times[key].append(time.perf_counter() - t0)
+            for key, http in (("full_on", h_on), ("full_off", h_off)):
+                t0 = time.perf_counter()
+                r = http.post("/v1/stance", content=body, headers=headers)
+                times[key].append(time.perf_counter() - t0)
+                assert r.status_code == 200, r.text
+    med = {f"{k}_p50_ms": float(np.median(v) * 1e3) for k, v in times.items()}
+    med["query_off_over_on"] = med["query_off_p50_ms"] / med["query_on_p50_ms"]
+    med["full_off_over_on"] = med["full_off_p50_ms"] / med["full_on_p50_ms"]
+    return med
+
+
 def _wrk(url: str, connections: int, script: Path | None) -> tuple[float, str]:
     cmd = [
         "wrk",
@@ -248,6 +283,8 @@ def main() -> int:
     ap.add_argument("--library", type=Path, default=REPO / "out" / "library" / "default.h5")
     ap.add_argument("--quick", action="store_true", help="fewer repeats (a smoke run)")
     ap.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    ap.add_argument("--skip-fast-path", action="store_true", help="no fast path on/off section")
+    ap.add_argument("--skip-wrk", action="store_true", help="no wrk section")
     args = ap.parse_args()
     if not args.library.exists():
         print(f"no library at {args.library}: run `make demo` or `hopper-library build default`")
@@ -270,7 +307,20 @@ def main() -> int:
         ("/livez", "livez"),
     ):
         print(f"{label:22s}p50 {h[key + '_p50_ms']:.3f} ms   p99 {h[key + '_p99_ms']:.3f} ms")
-    res["wrk"] = throughput(lib, args.library, args.quick)
+    if args.skip_fast_path:
+        res["fast_path"] = None
+    else:
+        f = res["fast_path"] = fast_path(lib, args.library, args.quick)
+        print("\n## stance fast path on / off (two services, requests alternating), p50")
+        for label, key in (("typed client query", "query"), ("full answer (httpx)", "full")):
+            print(
+                f"{label:22s}on {f[key + '_on_p50_ms']:.3f} ms   "
+                f"off {f[key + '_off_p50_ms']:.3f} ms   off / on {f[key + '_off_over_on']:.2f}"
+            )
+    if args.skip_wrk:
+        res["wrk"] = []
+    else:
+        res["wrk"] = throughput(lib, args.library, args.quick)
     if res["wrk"]:
         print(f"\n## wrk, {WRK_SECONDS} s per run (full answer vs /livez, same server)")
         print(
