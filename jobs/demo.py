@@ -5,8 +5,8 @@
 2. Starts ``hopper-serve`` on a free loopback port as a subprocess and waits for /readyz.
 3. Runs the library controller through HTTP for ``--hops`` hops, noise-free and at
    noise level ``--noise`` for each of ``--seeds``; then the Raibert PD and the online
-   BVP controller, solving the library's own problem (its cost), on the same seeds (a
-   process pool of ``--workers``).
+   BVP controller, solving the library's own problem (its cost; ``--bvp-cost paper``
+   for the paper's pure jerk), on the same seeds (a process pool of ``--workers``).
 4. Prints one comparison table: the jerk metrics (the paper's at touchdown and liftoff,
    the jumps at the phase changes, in phase), peak hip torque and leg force,
    touchdown-angle error, apex height and speed tracking, |ψ|, time per phase change,
@@ -42,6 +42,7 @@ from .build_library import build
 from .grid import load_spec
 from .options import OptionError, check_workers
 from .study import (
+    BVP_COSTS,
     OneLineParser,
     RunSpec,
     ServiceStartError,
@@ -380,6 +381,13 @@ def _parser() -> OneLineParser:
         default=DEFAULT_DEADLINE,
         help="library controller deadline, s",
     )
+    p.add_argument(
+        "--bvp-cost",
+        choices=BVP_COSTS,
+        default="library",
+        help="the online BVP controller's cost: the library's own (default: the criteria "
+        "then compare the lookup with the solve it replaces) or the paper's pure jerk",
+    )
     p.add_argument("--workers", "-j", type=int, default=2, help="processes for PD and BVP runs")
     p.add_argument(
         "--shift-points",
@@ -446,13 +454,13 @@ def main(argv: list[str] | None = None) -> int:
 
     exit_on_sigterm()
     conditions = [(0.0, 0)] + [(args.noise, s) for s in args.seeds]
-    # The BVP controller solves the library's own problem (its ρ_u): the in-phase jerk
-    # criterion then compares the lookup with the solve it replaces (docs/simulator.md).
+    # By default the BVP controller solves the library's own problem (its ρ_u): the
+    # in-phase jerk criterion then compares the lookup with the solve it replaces.
     common = {
         "hops": args.hops,
         "library": str(args.library),
         "deadline": args.deadline,
-        "bvp_cost": "library",
+        "bvp_cost": args.bvp_cost,
     }
     service = {}
     try:
@@ -530,6 +538,7 @@ def main(argv: list[str] | None = None) -> int:
         "library": lib_info,
         "service": service,
         "hops": args.hops,
+        "bvp_cost": args.bvp_cost,
         "conditions": [{"noise_level": lv, "seed": s} for lv, s in conditions],
         "table": cells,
         "criteria": crit,

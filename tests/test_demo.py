@@ -28,6 +28,7 @@ def test_demo_runs_the_three_controllers_and_reports(tmp_path, capsys):
     assert demo.main(["--library", str(path), "--out", str(out), *FAST]) == demo.EXIT_OK
     printed = capsys.readouterr().out
     report = json.loads((out / "report.json").read_text())
+    assert report["bvp_cost"] == "library"  # the BVP solves the library's own problem
     # one table: a column per controller and condition, the rows the issue names
     header = next(line for line in printed.splitlines() if "library n0" in line)
     assert header.split() == [
@@ -91,7 +92,14 @@ def test_a_service_that_cannot_start_is_reported(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "argv", [["--hops", "0"], ["--seeds", "a"], ["--workers", "0"], ["--deadline", "-1"]]
+    "argv",
+    [
+        ["--hops", "0"],
+        ["--seeds", "a"],
+        ["--workers", "0"],
+        ["--deadline", "-1"],
+        ["--bvp-cost", "x"],
+    ],
 )
 def test_bad_options_are_one_line_and_exit_3(argv, tmp_path, capsys):
     assert demo.main([*argv, "--out", str(tmp_path)]) == demo.EXIT_USAGE
