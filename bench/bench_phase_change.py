@@ -37,10 +37,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import trajlib as tl  # noqa: E402
-from jobs.study import serve, service_client, source_errors, timed  # noqa: E402
+from jobs.study import (  # noqa: E402
+    library_bvp_config,
+    serve,
+    service_client,
+    source_errors,
+    timed,
+)
 from trajlib.sim import (  # noqa: E402
     BVPController,
-    BVPControllerConfig,
     LibraryController,
     LibraryControllerConfig,
     SimConfig,
@@ -73,7 +78,7 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
     lib = tl.read_library(library)
     gait = tl.GaitTarget(dx=lib.constants["gait_dx"], apex=lib.constants["gait_apex"])
     cfg = LibraryControllerConfig.from_library(lib, deadline=DEADLINE)
-    bvp_config = BVPControllerConfig(cost=cfg.cost)  # the same problem as the library's
+    bvp_config = library_bvp_config(lib)  # the same problem as the library's
     runs: dict[str, list[float]] = {
         k: [] for k in ("query", "lib_td", "lib_lo", "solve", "bvp_td", "bvp_lo")
     }

@@ -4,13 +4,17 @@
 :class:`trajlib.StanceLookup`, returning the same types (:class:`trajlib.LookupResult`,
 :class:`trajlib.Trajectory`, :class:`trajlib.StanceAnswer`), built from the same node data
 the service's lookup produced: a simulator cannot tell a served answer from a local one.
-:class:`AsyncServiceLookup` is the same over ``httpx.AsyncClient``.
+:class:`AsyncServiceLookup` is the same over ``httpx.AsyncHTTPTransport``.
 
 Only httpx and trajlib are needed (orjson is used when installed).
 
 Behaviour on the wire:
 
-* every request has an explicit timeout (``timeout``, s, for connect, read and write);
+* requests go straight to an httpx transport (``handle_request``), not through
+  ``httpx.Client``: no proxy from the environment, no auth from the URL, no cookies,
+  redirects or default headers (the service uses none of them);
+* every request has an explicit timeout (``timeout``, s, > 0, for connect, read, write
+  and the connection pool; settable on a live client);
 * connect errors and 503 answers are retried up to ``retries`` times, with exponential
   backoff from ``backoff`` s (a 503's ``Retry-After`` is honoured up to
   ``MAX_RETRY_AFTER``); nothing else is retried;

@@ -31,6 +31,7 @@ Usage::
     hopper-study [--controllers pd,bvp,library] [--levels 0,1,2,3,5] [--seeds 5]
                  [--hops 50] [--mismatch-level 1] [--mismatch-seeds 5] [--no-mismatch]
                  [--library out/library/default.h5] [--source http|local] [--deadline S]
+                 [--bvp-cost paper|library]
                  [--workers N | --scheduler ADDRESS] [--out out/study] [--no-progress]
                  [--no-plots]
 
@@ -272,8 +273,17 @@ def _bvp_controller(spec: RunSpec, nominal: tl.HopperParams) -> BVPController:
         return BVPController(nominal)
     if spec.bvp_cost != "library" or spec.library is None:
         raise ValueError(f"bvp_cost {spec.bvp_cost!r} needs one of {BVP_COSTS} and a library")
-    cost = LibraryControllerConfig.from_library(cached_library(spec.library)[0]).cost
-    return BVPController(nominal, config=BVPControllerConfig(cost=cost))
+    return BVPController(nominal, config=library_bvp_config(cached_library(spec.library)[0]))
+
+
+def library_bvp_config(lib: tl.StanceLibrary) -> BVPControllerConfig:
+    """The online BVP controller's options for ``lib``'s own problem.
+
+    Its convention, cost and solver options: the problem the library controller's online
+    fallback solves (:meth:`LibraryControllerConfig.from_library`).
+    """
+    own = LibraryControllerConfig.from_library(lib)
+    return BVPControllerConfig(convention=own.convention, cost=own.cost, solver=own.solver)
 
 
 def source_errors() -> dict:

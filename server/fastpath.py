@@ -2,7 +2,7 @@
 
 A controller asks for one stance plan at every touchdown, and waits for it. FastAPI's
 routing, dependency resolution and request parsing cost about as much as the lookup
-itself (docs/service.md, "Where a query's time goes"). This middleware answers the
+itself (docs/simulator.md, "Where the query's time goes"). This middleware answers the
 common case directly, with the route's own parts:
 
 * the body is validated by the route's own pydantic model (``StanceQuery``, built from
@@ -63,7 +63,7 @@ class StanceFastPath:
         body, more = b"", True
         while more:
             message = await receive()
-            if message["type"] != "http.request":  # the client left: let the route see it
+            if message["type"] != "http.request":  # the client left: the route sees it too
                 await self.app(scope, _replay(body, receive, message), send)
                 return
             body += message.get("body", b"")
@@ -111,8 +111,14 @@ def _content_type(scope: Scope) -> bytes | None:
 
 
 def _replay(body: bytes, receive: Receive, pending: Message | None = None) -> Receive:
-    """A ``receive`` that gives ``body`` once (then ``pending``, then the real receive)."""
-    queue: list[Message] = [{"type": "http.request", "body": body, "more_body": False}]
+    """A ``receive`` that gives ``body`` once, then ``pending``, then the real receive.
+
+    With a ``pending`` message (a disconnect before the body ended) the body is replayed
+    as unfinished (``more_body``), so the route sees what the middleware saw.
+    """
+    queue: list[Message] = [
+        {"type": "http.request", "body": body, "more_body": pending is not None}
+    ]
     if pending is not None:
         queue.append(pending)
 

@@ -13,17 +13,13 @@ from collections.abc import Collection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from . import metrics
-from .problems import overloaded_response, problem_response
+from .problems import BodyTooLarge, overloaded_response
 
 __all__ = ["BodySizeLimit", "ConcurrencyLimit", "UNLIMITED_PATHS"]
 
 # Probes and the metrics scrape stay answerable under overload: they are cheap, and they
 # are how an operator sees the overload.
 UNLIMITED_PATHS = frozenset({"/livez", "/readyz", "/metrics"})
-
-
-class _TooLarge(Exception):
-    pass
 
 
 class BodySizeLimit:
@@ -58,7 +54,7 @@ class BodySizeLimit:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
-                    raise _TooLarge
+                    raise BodyTooLarge(seen, self.max_bytes)
             return message
 
         async def tracking_send(message: Message) -> None:
@@ -69,18 +65,12 @@ class BodySizeLimit:
 
         try:
             await self.app(scope, counted, tracking_send)
-        except _TooLarge:
+        except BodyTooLarge as exc:  # no route's handler answered it (the fast path)
             if not started:
-                await self._refuse(scope, receive, send, seen)
+                await exc.response(scope.get("path"))(scope, receive, send)
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: int) -> None:
-        what = "of unknown size" if size < 0 else f"of at least {size} bytes"
-        response = problem_response(
-            "body-too-large",
-            f"the request body {what} exceeds the limit of {self.max_bytes} bytes",
-            scope.get("path"),
-            allowed=f"<= {self.max_bytes} bytes",
-        )
+        response = BodyTooLarge(size, self.max_bytes).response(scope.get("path"))
         await response(scope, receive, send)
 
 

@@ -23,6 +23,7 @@ from client.protocol import PROBLEM_JSON, PROBLEMS, problem_type
 
 __all__ = [
     "ProblemError",
+    "BodyTooLarge",
     "problem_response",
     "install_handlers",
     "DOMAIN_PROBLEMS",
@@ -51,6 +52,32 @@ class ProblemError(Exception):
     def __init__(self, slug: str, detail: str, headers: dict | None = None, **extra: Any):
         super().__init__(detail)
         self.slug, self.detail, self.headers, self.extra = slug, detail, headers, extra
+
+
+class BodyTooLarge(StarletteHTTPException):
+    """A request body past the limit, found while it streams in (413 body-too-large).
+
+    An ``HTTPException``, so that a route's body reader re-raises it and the app's handler
+    answers with :meth:`response`; where no route reads the body (the stance fast path),
+    :class:`server.limits.BodySizeLimit` answers with the same document.
+
+    Parameters
+    ----------
+    size : int
+        Bytes seen so far (−1: unknown).
+    max_bytes : int
+        The limit, bytes.
+    """
+
+    def __init__(self, size: int, max_bytes: int):
+        what = "of unknown size" if size < 0 else f"of at least {size} bytes"
+        super().__init__(413, f"the request body {what} exceeds the limit of {max_bytes} bytes")
+        self.max_bytes = max_bytes
+
+    def response(self, instance: str | None) -> Response:
+        return problem_response(
+            "body-too-large", self.detail, instance, allowed=f"<= {self.max_bytes} bytes"
+        )
 
 
 def safe_value(value: Any) -> Any:
@@ -181,6 +208,8 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if isinstance(exc, BodyTooLarge):
+            return exc.response(request.url.path)
         fallback = "invalid-request" if 400 <= exc.status_code < 500 else "internal"
         slug = _STATUS_SLUGS.get(exc.status_code, fallback)
         return problem_response(slug, str(exc.detail), request.url.path, headers=exc.headers)

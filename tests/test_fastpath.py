@@ -7,6 +7,8 @@ route). Status, body bytes and the checksum header must be identical.
 
 from __future__ import annotations
 
+import asyncio
+
 import orjson
 import pytest
 from fastapi.testclient import TestClient
@@ -94,13 +96,96 @@ def test_other_content_types_and_broken_bodies_get_the_routes_answer(clients, bo
     assert r.status_code in (200, 415, 422)
 
 
-def test_a_chunked_body_is_read_whole(clients):
-    fast, _ = clients
-    payload = orjson.dumps({"point": GOOD, "channels": ["F"]})
+def test_a_streamed_body_past_the_limit_gets_the_same_413(damaged_tiny_library):
+    apps = [
+        TestClient(create_app(ServiceSettings(library=damaged_tiny_library, **kw)))
+        for kw in ({"max_body_bytes": 2000}, {"max_body_bytes": 2000, "fast_path": False})
+    ]
+    payload = orjson.dumps({"point": GOOD, "times": [0.0] * 800})  # over 2000 bytes
 
-    def chunks():
-        yield payload[:10]
-        yield payload[10:]
+    def chunks():  # no content-length: the limit is found while the body streams in
+        yield payload[:1500]
+        yield payload[1500:]
 
-    r = fast.post("/v1/stance", content=chunks(), headers={"content-type": "application/json"})
-    assert r.status_code == 200 and len(r.json()["channels"]["F"]) > 2
+    answers = [
+        c.post("/v1/stance", content=chunks(), headers={"content-type": "application/json"})
+        for c in apps
+    ]
+    assert [a.status_code for a in answers] == [413, 413]
+    assert answers[0].content == answers[1].content
+    assert answers[0].json()["allowed"] == "<= 2000 bytes"
+
+
+class _Downstream:
+    """The app behind the middleware, recording what reaches it (it answers 204)."""
+
+    def __init__(self):
+        self.calls: list[list[dict]] = []
+
+    async def __call__(self, scope, receive, send):
+        got = [await receive()]
+        while got[-1]["type"] == "http.request" and got[-1].get("more_body"):
+            got.append(await receive())
+        self.calls.append(got)
+        await send({"type": "http.response.start", "status": 204, "headers": []})
+        await send({"type": "http.response.body", "body": b""})
+
+
+def _drive(mw: StanceFastPath, messages: list[dict]) -> list[dict]:
+    """Run ``mw`` on one POST /v1/stance with ``messages`` as what the client sends."""
+    scope = {
+        "type": "http",
+        "method": "POST",
+        "path": "/v1/stance",
+        "headers": [(b"content-type", b"application/json")],
+    }
+    queue, sent = list(messages), []
+
+    async def receive():
+        return queue.pop(0) if queue else {"type": "http.disconnect"}
+
+    async def send(message):
+        sent.append(message)
+
+    asyncio.run(mw(scope, receive, send))
+    return sent
+
+
+def _in_two(body: bytes) -> list[dict]:
+    return [
+        {"type": "http.request", "body": body[:7], "more_body": True},
+        {"type": "http.request", "body": body[7:], "more_body": False},
+    ]
+
+
+def test_valid_queries_never_reach_the_route_and_the_rest_arrive_whole(clients):
+    fast, slow = clients
+    assert fast.post("/v1/stance", json={"point": GOOD}).status_code == 200
+    mw = _middleware(fast)
+    down = _Downstream()
+    probe = StanceFastPath(down, mw.path, mw.model, mw.holder)
+    for body in map(orjson.dumps, VALID):
+        sent = _drive(probe, _in_two(body))
+        assert not down.calls  # answered here, in two chunks read whole
+        assert sent[0]["status"] == 200
+        route = slow.post("/v1/stance", content=body, headers={"content-type": "application/json"})
+        assert sent[1]["body"] == route.content
+    for body in map(orjson.dumps, REFUSED):
+        down.calls.clear()
+        _drive(probe, _in_two(body))
+        (got,) = down.calls
+        assert got == [{"type": "http.request", "body": body, "more_body": False}]
+
+
+def test_a_client_gone_mid_body_reaches_the_route_as_a_disconnect(clients):
+    assert clients[0].post("/v1/stance", json={"point": GOOD}).status_code == 200
+    mw = _middleware(clients[0])
+    down = _Downstream()
+    probe = StanceFastPath(down, mw.path, mw.model, mw.holder)
+    body = orjson.dumps({"point": GOOD})
+    _drive(probe, [{"type": "http.request", "body": body[:7], "more_body": True}])
+    (got,) = down.calls
+    assert got == [
+        {"type": "http.request", "body": body[:7], "more_body": True},
+        {"type": "http.disconnect"},
+    ]

@@ -98,7 +98,9 @@ def test_the_bvp_controller_solves_the_paper_or_the_library_cost():
     spec = study.RunSpec("bvp", 0.0, 0, hops=1, library=str(path))
     assert study._bvp_controller(spec, nominal).cfg.cost == tl.StanceCost()
     spec = study.RunSpec("bvp", 0.0, 0, hops=1, library=str(path), bvp_cost="library")
-    assert study._bvp_controller(spec, nominal).cfg.cost.rho_u == rho_u
+    cfg = study._bvp_controller(spec, nominal).cfg
+    assert cfg.cost.rho_u == rho_u and cfg.convention == lib.convention
+    assert cfg.solver == tl.SolverOptions(**lib.grid_spec["solver"])
     with pytest.raises(ValueError, match="bvp_cost"):
         study._bvp_controller(study.RunSpec("bvp", 0.0, 0, bvp_cost="mpc"), nominal)
 
