@@ -15,7 +15,8 @@ Sections (each prints a table):
 1. in-process: one point (``StanceLookup.answer``), a batch of 1000 points, and an online
    solve (``StanceLookup.solve``) of the same points;
 2. sequential HTTP through ``client.http.ServiceLookup`` against a live ``hopper-serve``:
-   p50 and p99 of a full answer, and of /livez;
+   p50 and p99 of a full answer, and of /livez; the stance fast path on and off; a batch
+   of full answers in the binary layout against JSON;
 3. wrk (Debian package ``wrk``; skipped if absent) at 1, 8, 32 and 64 connections, 1 and 2
    uvicorn workers, full answer against /livez. wrk shares the 2 cores with the server.
 """
@@ -221,6 +222,43 @@ def fast_path(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
     return med
 
 
+def batch_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
+    """A batch of full answers through the typed client: binary layout against JSON,
+    alternating, with the in-process lookup of the same points for reference."""
+    look = tl.StanceLookup(lib)
+    pts = [p for p in _points(lib, 2 * BATCH_POINTS, seed=5) if _answerable(look, p)]
+    pts = np.array(pts[:BATCH_POINTS])
+    repeats = 3 if quick else 7
+    times = {"arrays": [], "json": [], "in_process": []}
+    with (
+        Server(library, 1) as srv,
+        ServiceLookup(srv.url, timeout=60) as binary,
+        ServiceLookup(srv.url, timeout=60, arrays=False) as text,
+    ):
+        binary.answer(pts[:2]), text.answer(pts[:2])
+        for _ in range(repeats):
+            for key, fn in (
+                ("arrays", lambda: binary.answer(pts)),
+                ("json", lambda: text.answer(pts)),
+                ("in_process", lambda: look.answer(pts)),
+            ):
+                t0 = time.perf_counter()
+                fn()
+                times[key].append(time.perf_counter() - t0)
+    med = {f"{k}_ms": float(np.median(v) * 1e3) for k, v in times.items()}
+    med["points"] = len(pts)
+    med["json_over_arrays"] = med["json_ms"] / med["arrays_ms"]
+    return med
+
+
+def _answerable(look: tl.StanceLookup, p: np.ndarray) -> bool:
+    try:
+        look.answer(p[None], channels=("l",))
+    except tl.LookupFailed:
+        return False
+    return True
+
+
 def _wrk(url: str, connections: int, script: Path | None) -> tuple[float, str]:
     cmd = [
         "wrk",
@@ -317,6 +355,12 @@ def main() -> int:
                 f"{label:22s}on {f[key + '_on_p50_ms']:.3f} ms   "
                 f"off {f[key + '_off_p50_ms']:.3f} ms   off / on {f[key + '_off_over_on']:.2f}"
             )
+    b = res["batch_http"] = batch_http(lib, args.library, args.quick)
+    print(f"\n## a batch of {b['points']} full answers through the typed client, median")
+    print(
+        f"binary layout {b['arrays_ms']:.1f} ms   JSON {b['json_ms']:.1f} ms   "
+        f"JSON / binary {b['json_over_arrays']:.2f}   (in process {b['in_process_ms']:.1f} ms)"
+    )
     if args.skip_wrk:
         res["wrk"] = []
     else:

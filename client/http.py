@@ -53,7 +53,8 @@ import numpy as np
 import trajlib as tl
 from trajlib.model.params import real
 
-from .protocol import API_PREFIX, PROBLEMS, slug_of
+from .arrays import ARRAYS, unpack
+from .protocol import API_PREFIX, JSON, PROBLEMS, slug_of
 
 try:  # faster decoding when available; the client does not require it
     import orjson
@@ -347,10 +348,15 @@ def _floats(v, batch: bool) -> np.ndarray:
 
 
 def _decode(response: httpx.Response) -> Any:
+    media = response.headers.get("content-type", "").split(";", 1)[0].strip().lower()
     try:
+        if media == ARRAYS:
+            return unpack(response.content, _loads)
         return _loads(response.content)
-    except ValueError as exc:
-        raise ProtocolError(f"answer is not JSON ({exc}); status {response.status_code}") from exc
+    except ValueError as exc:  # LayoutError is a ValueError
+        raise ProtocolError(
+            f"answer is not {media or 'JSON'} ({exc}); status {response.status_code}"
+        ) from exc
 
 
 def _raise_for_problem(response: httpx.Response) -> None:
@@ -363,10 +369,10 @@ def _raise_for_problem(response: httpx.Response) -> None:
     raise cls(body)
 
 
-def _encode(body: dict | None) -> tuple[str | None, dict | None]:
+def _encode(body: dict | None, accept: dict) -> tuple[str | None, dict]:
     if body is None:
-        return None, None
-    return json.dumps(body, allow_nan=False), {"content-type": "application/json"}
+        return None, accept
+    return json.dumps(body, allow_nan=False), {"content-type": JSON, **accept}
 
 
 def _transport_failed(exc: httpx.TransportError, attempt: int, retries: int, url) -> None:
@@ -424,8 +430,11 @@ class _Client:
         retries: int = DEFAULT_RETRIES,
         backoff: float = DEFAULT_BACKOFF,
         transport=None,
+        arrays: bool = True,
     ):
         self.retries, self.backoff = int(retries), float(backoff)
+        # Stance answers in the binary layout where the service has it, else JSON.
+        self._accept = {"accept": f"{ARRAYS}, {JSON};q=0.5" if arrays else JSON}
         self.base_url = httpx.URL(str(base_url).rstrip("/"))
         if self.base_url.scheme not in ("http", "https") or not self.base_url.host:
             raise tl.ParameterError("base_url", str(base_url), "must be an http(s) URL")
@@ -472,6 +481,9 @@ class ServiceLookup(_Client):
     transport : httpx.BaseTransport, optional
         A custom transport; default an ``httpx.HTTPTransport`` (one connection pool).
         Requests are sent straight to it (see ``_Client``).
+    arrays : bool
+        Ask for stance answers in the binary layout of :mod:`client.arrays` (raw float64
+        arrays, no JSON parsing); a service without it answers JSON, which is read too.
 
     Examples
     --------
@@ -498,7 +510,7 @@ class ServiceLookup(_Client):
         return response
 
     def _request(self, method: str, path: str, body: dict | None = None) -> Any:
-        content, headers = _encode(body)
+        content, headers = _encode(body, self._accept)
         for attempt in range(self.retries + 1):
             try:
                 response = self._send(method, path, content, headers)
@@ -633,7 +645,7 @@ class AsyncServiceLookup(_Client):
         return response
 
     async def _request(self, method: str, path: str, body: dict | None = None) -> Any:
-        content, headers = _encode(body)
+        content, headers = _encode(body, self._accept)
         for attempt in range(self.retries + 1):
             try:
                 response = await self._send(method, path, content, headers)

@@ -72,20 +72,21 @@ class StanceFastPath:
         if answer is None:
             await self.app(scope, _replay(body, receive), send)
             return
+        content, media = answer
         await send(
             {
                 "type": "http.response.start",
                 "status": 200,
                 "headers": [
-                    (b"content-type", _JSON),
-                    (b"content-length", str(len(answer)).encode()),
+                    (b"content-type", media.encode()),
+                    (b"content-length", str(len(content)).encode()),
                 ],
             }
         )
-        await send({"type": "http.response.body", "body": answer})
+        await send({"type": "http.response.body", "body": content})
 
-    def _answer(self, scope: Scope, body: bytes) -> bytes | None:
-        """The encoded answer, or None where the route must answer."""
+    def _answer(self, scope: Scope, body: bytes) -> tuple[bytes, str] | None:
+        """The answer's bytes and media type, or None where the route must answer."""
         lib = self.holder.current  # read once: this request is answered from this library
         if lib is None:
             return None
@@ -100,14 +101,20 @@ class StanceFastPath:
         except tl.TrajlibError:  # refused points and bad options: the route's problems
             return None
         scope[CHECKSUM_KEY] = lib.checksum
-        return service.encode(service.stance_answer_body(lib, a, q.include_nodes))
+        arrays = service.wants_arrays(_header(scope, b"accept"))
+        return service.render(service.stance_answer_body(lib, a, q.include_nodes), arrays)
+
+
+def _header(scope: Scope, name: bytes) -> bytes | None:
+    for key, value in scope["headers"]:
+        if key == name:
+            return value
+    return None
 
 
 def _content_type(scope: Scope) -> bytes | None:
-    for name, value in scope["headers"]:
-        if name == b"content-type":
-            return value.split(b";", 1)[0].strip().lower()
-    return None
+    value = _header(scope, b"content-type")
+    return None if value is None else value.split(b";", 1)[0].strip().lower()
 
 
 def _replay(body: bytes, receive: Receive, pending: Message | None = None) -> Receive:

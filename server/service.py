@@ -11,11 +11,21 @@ import numpy as np
 import orjson
 
 import trajlib as tl
+from client.arrays import ARRAYS, pack
+from client.protocol import JSON
 
 from .problems import ProblemError
 from .state import LoadedLibrary
 
-__all__ = ["encode", "stance", "stance_batch", "flight", "online_fallback_allowed"]
+__all__ = [
+    "encode",
+    "render",
+    "wants_arrays",
+    "stance",
+    "stance_batch",
+    "flight",
+    "online_fallback_allowed",
+]
 
 _ORJSON = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
@@ -23,6 +33,32 @@ _ORJSON = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 def encode(body: dict) -> bytes:
     """JSON bytes of an answer; NumPy arrays are written directly (NaN becomes null)."""
     return orjson.dumps(body, option=_ORJSON)
+
+
+def render(body: dict, arrays: bool) -> tuple[bytes, str]:
+    """The answer's bytes and media type: JSON, or the binary layout of :mod:`client.arrays`."""
+    if arrays:
+        return pack(body, dumps=encode), ARRAYS
+    return encode(body), JSON
+
+
+def wants_arrays(accept: str | bytes | None) -> bool:
+    """Whether an ``Accept`` header lists the binary layout (:data:`client.arrays.ARRAYS`)
+    with a non-zero quality; anything else gets JSON."""
+    if not accept:
+        return False
+    if isinstance(accept, bytes):
+        accept = accept.decode("latin-1")
+    for item in accept.split(","):
+        media, *params = (part.strip() for part in item.split(";"))
+        if media.lower() != ARRAYS:
+            continue
+        q = next((p[2:] for p in params if p.lower().startswith("q=")), "1")
+        try:
+            return float(q) > 0
+        except ValueError:
+            return False
+    return False
 
 
 def _point(lib: LoadedLibrary, point) -> list[float]:
@@ -110,8 +146,8 @@ def stance_online(lib: LoadedLibrary, q, time_limit: float) -> tl.StanceAnswer:
     return a
 
 
-def stance_batch(lib: LoadedLibrary, q) -> bytes:
-    """The encoded answer of a batch query, one vectorised lookup for every point."""
+def stance_batch(lib: LoadedLibrary, q) -> dict:
+    """The answer body of a batch query, one vectorised lookup for every point."""
     qs = q.queries
     points = np.array([_point(lib, p.point) for p in qs])
     dpsi0 = [p.dpsi0 for p in qs]
@@ -136,25 +172,23 @@ def stance_batch(lib: LoadedLibrary, q) -> bytes:
         if q.include_nodes
         else None
     )
-    return encode(
-        {
-            "nodes": nodes,
-            "source": "library",
-            "constrained": lib.constrained,
-            "checksum": lib.checksum,
-            "units": _units(names),
-            "duration": np.ascontiguousarray(a.duration),
-            "cell": np.ascontiguousarray(a.cell),
-            "feasible": np.ascontiguousarray(a.feasible),
-            "margins": _margins(a.margins),
-            "cell_margins": _margins(a.cell_margins),
-            "error_estimate": {
-                ch: np.ascontiguousarray(a.error[:, j]) for j, ch in enumerate(tl.ERROR_CHANNELS)
-            },
-            "t": np.ascontiguousarray(a.t),
-            "channels": {c: np.ascontiguousarray(v) for c, v in a.channels.items()},
-        }
-    )
+    return {
+        "nodes": nodes,
+        "source": "library",
+        "constrained": lib.constrained,
+        "checksum": lib.checksum,
+        "units": _units(names),
+        "duration": np.ascontiguousarray(a.duration),
+        "cell": np.ascontiguousarray(a.cell),
+        "feasible": np.ascontiguousarray(a.feasible),
+        "margins": _margins(a.margins),
+        "cell_margins": _margins(a.cell_margins),
+        "error_estimate": {
+            ch: np.ascontiguousarray(a.error[:, j]) for j, ch in enumerate(tl.ERROR_CHANNELS)
+        },
+        "t": np.ascontiguousarray(a.t),
+        "channels": {c: np.ascontiguousarray(v) for c, v in a.channels.items()},
+    }
 
 
 def _fill_dpsi0(lib: LoadedLibrary, values: list) -> np.ndarray:

@@ -74,11 +74,12 @@ def test_fast_path_answers_valid_queries_itself_and_passes_the_rest_on(clients):
     mw = _middleware(fast)
     assert mw is not None
     for body in VALID:
-        scope = {}
-        answer = mw._answer(scope, orjson.dumps(body))
-        assert answer is not None and orjson.loads(answer)["checksum"] == scope[CHECKSUM_KEY]
+        scope = {"headers": []}
+        content, media = mw._answer(scope, orjson.dumps(body))
+        assert media == "application/json"
+        assert orjson.loads(content)["checksum"] == scope[CHECKSUM_KEY]
     for body in REFUSED:
-        assert mw._answer({}, orjson.dumps(body)) is None
+        assert mw._answer({"headers": []}, orjson.dumps(body)) is None
 
 
 @pytest.mark.parametrize(

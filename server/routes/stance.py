@@ -10,12 +10,28 @@ from fastapi import APIRouter, Request
 from starlette.responses import Response
 
 import trajlib as tl
+from client.arrays import ARRAYS
 
 from .. import metrics, service
 from ..deps import LibraryDep, SettingsDep
 from ..problems import ProblemError
 from ..schemas import Problem, Schemas
 
+ARRAYS_DOC = (
+    "with `Accept: application/x-hopper-arrays`: the same answer as a JSON header and raw "
+    "little-endian float64 arrays (layout: client/arrays.py, docs/service.md)"
+)
+# The 200 answer's second media type (client.arrays), besides the JSON of the response model.
+ARRAYS_200 = {
+    200: {
+        "content": {
+            ARRAYS: {
+                "schema": {"type": "string", "format": "binary"},
+                "description": ARRAYS_DOC,
+            }
+        }
+    }
+}
 ERRORS = {
     413: {"model": Problem, "description": "body-too-large"},
     422: {
@@ -52,6 +68,12 @@ async def _solve_online(request: Request, lib, q, settings):
     )
 
 
+def _answer(request: Request, body: dict) -> Response:
+    """JSON, or the binary layout where the request's Accept header asks for it."""
+    content, media = service.render(body, service.wants_arrays(request.headers.get("accept")))
+    return Response(content, media_type=media)
+
+
 def stance_router(schemas: Schemas) -> APIRouter:
     router = APIRouter(tags=["stance"])
     StanceQuery, StanceBatchQuery = schemas.StanceQuery, schemas.StanceBatchQuery
@@ -61,7 +83,7 @@ def stance_router(schemas: Schemas) -> APIRouter:
         "/stance",
         response_model=schemas.StanceAnswer,
         summary="The stance plan at one touchdown state",
-        responses=ERRORS,
+        responses=ERRORS | ARRAYS_200,
     )
     async def stance(q: StanceQuery, lib: LibraryDep, settings: SettingsDep, request: Request):  # type: ignore[valid-type]
         try:
@@ -70,8 +92,7 @@ def stance_router(schemas: Schemas) -> APIRouter:
             if not (q.solve_online and service.online_fallback_allowed(exc, q.require_feasible)):
                 raise
             a = await _solve_online(request, lib, q, settings)
-        body = service.stance_answer_body(lib, a, q.include_nodes)
-        return Response(service.encode(body), media_type="application/json")
+        return _answer(request, service.stance_answer_body(lib, a, q.include_nodes))
 
     @router.post(
         "/stance/solve",
@@ -80,22 +101,21 @@ def stance_router(schemas: Schemas) -> APIRouter:
         description="Solves the library's problem at the point under the service's time "
         "limit (`source: solver`), for points outside the grid. Slower than /v1/stance by "
         "two orders of magnitude; the number of solves at once is bounded.",
-        responses=ERRORS,
+        responses=ERRORS | ARRAYS_200,
     )
     async def stance_solve(
         q: StanceSolveQuery, lib: LibraryDep, settings: SettingsDep, request: Request
     ):  # type: ignore[valid-type]
         a = await _solve_online(request, lib, q, settings)
-        body = service.stance_answer_body(lib, a, q.include_nodes)
-        return Response(service.encode(body), media_type="application/json")
+        return _answer(request, service.stance_answer_body(lib, a, q.include_nodes))
 
     @router.post(
         "/stance/batch",
         response_model=schemas.StanceBatchAnswer,
         summary="Stance plans at many touchdown states, answered vectorised",
-        responses=ERRORS,
+        responses=ERRORS | ARRAYS_200,
     )
-    async def stance_batch(q: StanceBatchQuery, lib: LibraryDep):  # type: ignore[valid-type]
-        return Response(service.stance_batch(lib, q), media_type="application/json")
+    async def stance_batch(q: StanceBatchQuery, lib: LibraryDep, request: Request):  # type: ignore[valid-type]
+        return _answer(request, service.stance_batch(lib, q))
 
     return router
