@@ -185,6 +185,25 @@ def test_vectorised_boundary_broadcasts_like_the_scalar_map(params, convention, 
         np.testing.assert_allclose(end[:, i], e, rtol=1e-14, atol=1e-15)
 
 
+def test_touchdown_state_stores_floats_and_names_the_refused_field():
+    td = tl.TouchdownState(gamma=np.float32(0.25), dx=np.int64(1), dy=-2)
+    assert (td.gamma, td.dx, td.dy) == (pytest.approx(0.25), 1.0, -2.0)
+    assert all(type(v) is float for v in (td.gamma, td.dx, td.dy))
+    for kwargs, field, value in [
+        ({"gamma": 1.6}, "touchdown.gamma", 1.6),
+        ({"gamma": -np.pi / 2}, "touchdown.gamma", -np.pi / 2),
+        ({"gamma": float("nan")}, "touchdown.gamma", None),
+        ({"dx": float("inf")}, "touchdown.dx", None),
+        ({"dy": 0.0}, "touchdown.dy", 0.0),
+        ({"dy": "x"}, "touchdown.dy", None),
+    ]:
+        with pytest.raises(ParameterError) as info:
+            tl.TouchdownState(**({"gamma": 0.1, "dx": 0.4, "dy": -2.4} | kwargs))
+        assert info.value.field == field
+        if value is not None:
+            assert info.value.value == value
+
+
 def test_unknown_convention_is_refused_with_the_choices(params):
     with pytest.raises(tl.ConventionError) as info:
         stance_boundary_arrays(0.09, 0.4, -2.4, params, 0.4, 0.8, convention="mirror")
