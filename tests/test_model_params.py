@@ -189,6 +189,7 @@ def test_touchdown_state_stores_floats_and_names_the_refused_field():
     td = tl.TouchdownState(gamma=np.float32(0.25), dx=np.int64(1), dy=-2)
     assert (td.gamma, td.dx, td.dy) == (pytest.approx(0.25), 1.0, -2.0)
     assert all(type(v) is float for v in (td.gamma, td.dx, td.dy))
+    assert tl.TouchdownState(gamma=1.5, dx=0.4, dy=-2.4).gamma == 1.5  # anything below π/2
     for kwargs, field, value in [
         ({"gamma": 1.6}, "touchdown.gamma", 1.6),
         ({"gamma": -np.pi / 2}, "touchdown.gamma", -np.pi / 2),
@@ -202,6 +203,8 @@ def test_touchdown_state_stores_floats_and_names_the_refused_field():
         assert info.value.field == field
         if value is not None:
             assert info.value.value == value
+        if field == "touchdown.gamma" and value is not None:
+            assert str(info.value) == f"`{field}` must lie in (−π/2, π/2) rad, but got {value!r}."
 
 
 def test_unknown_convention_is_refused_with_the_choices(params):
