@@ -20,17 +20,17 @@ online solve. Such a request is validated twice; a valid one, once.
 from __future__ import annotations
 
 from pydantic import BaseModel, ValidationError
+from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import trajlib as tl
+from client.protocol import JSON
 
 from . import service
 from .observe import CHECKSUM_KEY
 from .state import LibraryHolder
 
 __all__ = ["StanceFastPath"]
-
-_JSON = b"application/json"
 
 
 class StanceFastPath:
@@ -52,23 +52,24 @@ class StanceFastPath:
         self.app, self.path, self.model, self.holder = app, path, model, holder
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if not (
-            scope["type"] == "http"
-            and scope["path"] == self.path
-            and scope["method"] == "POST"
-            and _content_type(scope) == _JSON
-        ):
+        if not (scope["type"] == "http" and scope["path"] == self.path):
             await self.app(scope, receive, send)
             return
-        body, more = b"", True
+        headers = Headers(scope=scope)
+        media = headers.get("content-type", "").split(";", 1)[0].strip().lower()
+        if scope["method"] != "POST" or media != JSON:
+            await self.app(scope, receive, send)
+            return
+        chunks, more = [], True
         while more:
             message = await receive()
             if message["type"] != "http.request":  # the client left: the route sees it too
-                await self.app(scope, _replay(body, receive, message), send)
+                await self.app(scope, _replay(b"".join(chunks), receive, message), send)
                 return
-            body += message.get("body", b"")
+            chunks.append(message.get("body", b""))
             more = message.get("more_body", False)
-        answer = self._answer(scope, body)
+        body = b"".join(chunks)
+        answer = self._answer(scope, body, headers.get("accept"))
         if answer is None:
             await self.app(scope, _replay(body, receive), send)
             return
@@ -85,7 +86,7 @@ class StanceFastPath:
         )
         await send({"type": "http.response.body", "body": content})
 
-    def _answer(self, scope: Scope, body: bytes) -> tuple[bytes, str] | None:
+    def _answer(self, scope: Scope, body: bytes, accept: str | None) -> tuple[bytes, str] | None:
         """The answer's bytes and media type, or None where the route must answer."""
         lib = self.holder.current  # read once: this request is answered from this library
         if lib is None:
@@ -101,20 +102,7 @@ class StanceFastPath:
         except tl.TrajlibError:  # refused points and bad options: the route's problems
             return None
         scope[CHECKSUM_KEY] = lib.checksum
-        arrays = service.wants_arrays(_header(scope, b"accept"))
-        return service.render(service.stance_answer_body(lib, a, q.include_nodes), arrays)
-
-
-def _header(scope: Scope, name: bytes) -> bytes | None:
-    for key, value in scope["headers"]:
-        if key == name:
-            return value
-    return None
-
-
-def _content_type(scope: Scope) -> bytes | None:
-    value = _header(scope, b"content-type")
-    return None if value is None else value.split(b";", 1)[0].strip().lower()
+        return service.render(service.stance_answer_body(lib, a, q.include_nodes), accept)
 
 
 def _replay(body: bytes, receive: Receive, pending: Message | None = None) -> Receive:

@@ -35,9 +35,10 @@ def encode(body: dict) -> bytes:
     return orjson.dumps(body, option=_ORJSON)
 
 
-def render(body: dict, arrays: bool) -> tuple[bytes, str]:
-    """The answer's bytes and media type: JSON, or the binary layout of :mod:`client.arrays`."""
-    if arrays:
+def render(body: dict, accept: str | bytes | None) -> tuple[bytes, str]:
+    """The answer's bytes and media type for a request's ``Accept`` header: the binary
+    layout of :mod:`client.arrays` where it asks for it (:func:`wants_arrays`), else JSON."""
+    if wants_arrays(accept):
         return pack(body, dumps=encode), ARRAYS
     return encode(body), JSON
 

@@ -75,11 +75,11 @@ def test_fast_path_answers_valid_queries_itself_and_passes_the_rest_on(clients):
     assert mw is not None
     for body in VALID:
         scope = {"headers": []}
-        content, media = mw._answer(scope, orjson.dumps(body))
+        content, media = mw._answer(scope, orjson.dumps(body), None)
         assert media == "application/json"
         assert orjson.loads(content)["checksum"] == scope[CHECKSUM_KEY]
     for body in REFUSED:
-        assert mw._answer({"headers": []}, orjson.dumps(body)) is None
+        assert mw._answer({"headers": []}, orjson.dumps(body), None) is None
 
 
 @pytest.mark.parametrize(

@@ -70,7 +70,7 @@ async def _solve_online(request: Request, lib, q, settings):
 
 def _answer(request: Request, body: dict) -> Response:
     """JSON, or the binary layout where the request's Accept header asks for it."""
-    content, media = service.render(body, service.wants_arrays(request.headers.get("accept")))
+    content, media = service.render(body, request.headers.get("accept"))
     return Response(content, media_type=media)
 
 
