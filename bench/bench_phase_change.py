@@ -8,7 +8,8 @@ BVP controller, each for ``--hops`` hops at noise level 1 on the same seeds, ``-
 times, and prints medians over the runs of the per-run medians:
 
 - the library controller's query through HTTP (``source_time`` of its library-served
-  touchdowns: request, server, transport, parse and the rebuilt trajectory);
+  touchdowns: request, server, transport, parse and the rebuilt trajectory), and the
+  same controller's query on the in-process lookup (what HTTP adds, in a simulation);
 - the online BVP controller's stance solve (``solver_time``) of the library's own
   problem (its cost, as the library controller's online fallback solves it);
 - each controller's whole touchdown hook (δ search, plan, guard, sampling) and liftoff
@@ -80,8 +81,9 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
     cfg = LibraryControllerConfig.from_library(lib, deadline=DEADLINE)
     bvp_config = library_bvp_config(lib)  # the same problem as the library's
     runs: dict[str, list[float]] = {
-        k: [] for k in ("query", "lib_td", "lib_lo", "solve", "bvp_td", "bvp_lo")
+        k: [] for k in ("query", "local", "lib_td", "lib_lo", "solve", "bvp_td", "bvp_lo")
     }
+    lookup = tl.StanceLookup(lib)
     counts = {"queries": 0, "library_plans": 0, "touchdowns": 0, "solves": 0}
     with contextlib.ExitStack() as stack:
         url, _ = stack.enter_context(serve(library))
@@ -99,6 +101,11 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
                 counts["queries"] += len(served)
                 counts["library_plans"] += ctl.sources["library"]
                 counts["touchdowns"] += len(r["td"])
+                # the same controller on the in-process lookup: what the query costs
+                # without HTTP, inside the same simulation
+                here = _run(LibraryController(lookup, lib.params, gait, cfg), lib, hops, seed)
+                local = [s["source_time"] for s in here["stance"] if s["source"] == "library"]
+                runs["local"].append(_median_ms(local))
                 b = _run(BVPController(lib.params, gait, bvp_config), lib, hops, seed)
                 runs["solve"].append(_median_ms([s["solver_time"] for s in b["stance"]]))
                 runs["bvp_td"].append(_median_ms(b["td"]))
@@ -129,6 +136,10 @@ def report(out: dict) -> None:
     )
     print("median over runs of the per-run median, ms:")
     print(f"  library query through HTTP      {m['query']:8.3f}")
+    print(
+        f"  the same, in-process lookup     {m['local']:8.3f}   "
+        f"HTTP adds {m['query'] - m['local']:.3f}"
+    )
     ratio = r["solve_over_query"]
     print(f"  online BVP solve                {m['solve']:8.3f}   solve / query {ratio:.1f}")
     print(f"  library touchdown hook          {m['lib_td']:8.3f}")

@@ -15,8 +15,9 @@ Sections (each prints a table):
 1. in-process: one point (``StanceLookup.answer``), a batch of 1000 points, and an online
    solve (``StanceLookup.solve``) of the same points;
 2. sequential HTTP through ``client.http.ServiceLookup`` against a live ``hopper-serve``:
-   p50 and p99 of a full answer, and of /livez; the stance fast path on and off; a batch
-   of full answers in the binary layout against JSON;
+   p50 and p99 of a full answer, and of /livez; the stance fast path on and off (the
+   app's own time in process, and through HTTP); a batch of full answers in the binary
+   layout against JSON;
 3. wrk (Debian package ``wrk``; skipped if absent) at 1, 8, 32 and 64 connections, 1 and 2
    uvicorn workers, full answer against /livez. wrk shares the 2 cores with the server.
 """
@@ -24,6 +25,7 @@ Sections (each prints a table):
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import re
@@ -226,8 +228,7 @@ def batch_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
     """A batch of full answers through the typed client: binary layout against JSON,
     alternating, with the in-process lookup of the same points for reference."""
     look = tl.StanceLookup(lib)
-    pts = [p for p in _points(lib, 2 * BATCH_POINTS, seed=5) if _answerable(look, p)]
-    pts = np.array(pts[:BATCH_POINTS])
+    pts = _points(lib, BATCH_POINTS, seed=5)
     repeats = 3 if quick else 7
     times = {"arrays": [], "json": [], "in_process": []}
     with (
@@ -251,12 +252,75 @@ def batch_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
     return med
 
 
-def _answerable(look: tl.StanceLookup, p: np.ndarray) -> bool:
-    try:
-        look.answer(p[None], channels=("l",))
-    except tl.LookupFailed:
-        return False
-    return True
+def app_in_process(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
+    """The app's own time per controller query (the ASGI call, no HTTP), with the stance
+    fast path and without, requests alternating between two apps of one process."""
+    from server import ServiceSettings, create_app
+
+    apps = {
+        name: create_app(ServiceSettings(library=library, fast_path=on))
+        for name, on in (("on", True), ("off", False))
+    }
+    names = lib.axis_names
+    bodies = [
+        json.dumps(
+            {
+                "point": dict(zip(names, p.tolist(), strict=True)),
+                "liftoff_shift": 0.01,
+                "channels": ["l"],
+                "include_nodes": True,
+            }
+        ).encode()
+        for p in _points(lib, 200, seed=6)
+    ]
+
+    async def call(app, body: bytes) -> float:
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "POST",
+            "scheme": "http",
+            "path": "/v1/stance",
+            "raw_path": b"/v1/stance",
+            "query_string": b"",
+            "root_path": "",
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+            ],
+            "client": ("127.0.0.1", 1),
+            "server": ("127.0.0.1", 8000),
+            "state": {},
+        }
+        sent = []
+
+        async def receive():
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(message):
+            sent.append(message)
+
+        t0 = time.perf_counter()
+        await app(scope, receive, send)
+        elapsed = time.perf_counter() - t0
+        assert sent[0]["status"] == 200, sent
+        return elapsed
+
+    async def run() -> dict:
+        times = {k: [] for k in apps}
+        n = HTTP_REQUESTS // (4 if quick else 1)
+        for i in range(n + 50):
+            for name, app in apps.items():
+                t = await call(app, bodies[i % len(bodies)])
+                if i >= 50:  # the first calls build the middleware stacks
+                    times[name].append(t)
+        return times
+
+    times = asyncio.run(run())
+    med = {f"app_{k}_us": float(np.median(v) * 1e6) for k, v in times.items()}
+    med["app_off_over_on"] = med["app_off_us"] / med["app_on_us"]
+    return med
 
 
 def _wrk(url: str, connections: int, script: Path | None) -> tuple[float, str]:
@@ -348,6 +412,12 @@ def main() -> int:
     if args.skip_fast_path:
         res["fast_path"] = None
     else:
+        a = res["app_in_process"] = app_in_process(lib, args.library, args.quick)
+        print("\n## the app's time per controller query, in process (ASGI call), median")
+        print(
+            f"fast path on {a['app_on_us']:.0f} µs   off {a['app_off_us']:.0f} µs   "
+            f"off / on {a['app_off_over_on']:.2f}"
+        )
         f = res["fast_path"] = fast_path(lib, args.library, args.quick)
         print("\n## stance fast path on / off (two services, requests alternating), p50")
         for label, key in (("typed client query", "query"), ("full answer (httpx)", "full")):
