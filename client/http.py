@@ -12,7 +12,10 @@ Behaviour on the wire:
 
 * requests go straight to an httpx transport (``handle_request``), not through
   ``httpx.Client``: no proxy from the environment, no auth from the URL, no cookies,
-  redirects or default headers (the service uses none of them);
+  redirects or default headers (the service uses none of them). For ``http://`` the
+  transport is :class:`client.wire.KeepAliveTransport`, one kept-alive HTTP/1.1
+  connection per thread with none of httpcore's pool and h11 machinery; ``https://``
+  uses ``httpx.HTTPTransport``;
 * every request has an explicit timeout (``timeout``, s, > 0, for connect, read, write
   and the connection pool; settable on a live client);
 * connect errors and 503 answers are retried up to ``retries`` times, with exponential
@@ -55,6 +58,7 @@ from trajlib.model.params import real
 
 from .arrays import ARRAYS, unpack
 from .protocol import API_PREFIX, JSON, PROBLEMS, slug_of
+from .wire import KeepAliveTransport
 
 try:  # faster decoding when available; the client does not require it
     import orjson
@@ -417,10 +421,12 @@ class _Client:
     Requests go straight to the transport (``handle_request``, httpx's public transport
     interface), past ``httpx.Client``'s cookie, auth, redirect and event-hook layers,
     which the service does not use: that is about 300 Python calls less per query. The
-    transport keeps the connection pool (one kept-alive connection per thread of use).
+    transport keeps one kept-alive connection per thread of use; the sync client's
+    default for ``http://`` is the lean :class:`~client.wire.KeepAliveTransport`.
     """
 
-    _TRANSPORT: type = httpx.HTTPTransport
+    _TRANSPORT: type = httpx.HTTPTransport  # for https; http gets the lean one below
+    _LEAN: type | None = KeepAliveTransport
 
     def __init__(
         self,
@@ -439,7 +445,10 @@ class _Client:
         if self.base_url.scheme not in ("http", "https") or not self.base_url.host:
             raise tl.ParameterError("base_url", str(base_url), "must be an http(s) URL")
         self.timeout = timeout
-        self._transport = self._TRANSPORT() if transport is None else transport
+        if transport is None:
+            lean = self._LEAN is not None and self.base_url.scheme == "http"
+            transport = self._LEAN() if lean else self._TRANSPORT()
+        self._transport = transport
         self._urls: dict[str, httpx.URL] = {}
         self._codec = _Codec()
 
@@ -479,8 +488,9 @@ class ServiceLookup(_Client):
     backoff : float
         First wait between attempts, s.
     transport : httpx.BaseTransport, optional
-        A custom transport; default an ``httpx.HTTPTransport`` (one connection pool).
-        Requests are sent straight to it (see ``_Client``).
+        A custom transport; default :class:`~client.wire.KeepAliveTransport` for
+        ``http://`` and ``httpx.HTTPTransport`` for ``https://``. Requests are sent
+        straight to it (see ``_Client``).
     arrays : bool
         Ask for stance answers in the binary layout of :mod:`client.arrays` (raw float64
         arrays, no JSON parsing); a service without it answers JSON, which is read too.
@@ -625,6 +635,7 @@ class AsyncServiceLookup(_Client):
     """
 
     _TRANSPORT = httpx.AsyncHTTPTransport
+    _LEAN = None
 
     async def __aenter__(self) -> AsyncServiceLookup:
         return self
