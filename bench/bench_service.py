@@ -14,10 +14,12 @@ Sections (each prints a table):
 
 1. in-process: one point (``StanceLookup.answer``), a batch of 1000 points, and an online
    solve (``StanceLookup.solve``) of the same points;
-2. sequential HTTP through ``client.http.ServiceLookup`` against a live ``hopper-serve``:
-   p50 and p99 of a full answer, and of /livez; the stance fast path on and off (the
-   app's own time in process, and through HTTP); a batch of full answers in the binary
-   layout against JSON;
+2. sequential HTTP against a live ``hopper-serve``: p50 and p99 of a full answer and of
+   /livez through ``httpx.Client``, and of the typed client's full answer and controller
+   query (``client.http.ServiceLookup``) on its lean transport against
+   ``httpx.HTTPTransport``, alternating; the stance fast path on and off (the app's own
+   time in process, and through HTTP); a batch of full answers in the binary layout
+   against JSON;
 3. wrk (Debian package ``wrk``; skipped if absent) at 1, 8, 32 and 64 connections, 1 and 2
    uvicorn workers, full answer against /livez. wrk shares the 2 cores with the server.
 """
@@ -156,9 +158,16 @@ class Server:
 
 
 def sequential_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
+    """Sequential requests to one worker: httpx.Client (JSON) for the full answer and
+    /livez, then the typed client's full answer (``answer``: every channel, 101 samples)
+    and controller query (``query``) on its default lean transport and on
+    ``httpx.HTTPTransport``, the two alternating."""
     n = HTTP_REQUESTS // (4 if quick else 1)
     pts = _points(lib, n, seed=2)
     names = lib.axis_names
+    typed: dict[str, list[float]] = {
+        f"{call}_{tr}": [] for call in ("client_full", "client_query") for tr in ("lean", "httpx")
+    }
     with Server(library, 1) as srv, httpx.Client(base_url=srv.url, timeout=5) as http:
         bodies = [json.dumps({"point": dict(zip(names, p.tolist(), strict=True))}) for p in pts]
         full, live = [], []
@@ -171,23 +180,34 @@ def sequential_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
             http.get("/livez")
             live.append(time.perf_counter() - t0)
         size = len(r.content)
-        with ServiceLookup(srv.url, timeout=5) as client:
-            client.query(pts[0])
-            typed = [0.0] * (n // 4)
-            for i in range(len(typed)):
-                t0 = time.perf_counter()
-                client.query(pts[i])
-                typed[i] = time.perf_counter() - t0
+        with (
+            ServiceLookup(srv.url, timeout=5) as lean,
+            ServiceLookup(srv.url, timeout=5, transport=httpx.HTTPTransport()) as plain,
+        ):
+            for p in pts[:20]:  # warm both
+                lean.answer(p), plain.answer(p), lean.query(p), plain.query(p)
+            for p in pts[: n // 2]:
+                for tr, client in (("lean", lean), ("httpx", plain)):
+                    t0 = time.perf_counter()
+                    client.answer(p)
+                    t1 = time.perf_counter()
+                    client.query(p)
+                    t2 = time.perf_counter()
+                    typed[f"client_full_{tr}"].append(t1 - t0)
+                    typed[f"client_query_{tr}"].append(t2 - t1)
     ms = lambda a, q: float(np.percentile(a, q) * 1e3)  # noqa: E731
-    return {
+    out = {
         "answer_bytes": size,
         "full_p50_ms": ms(full, 50),
         "full_p99_ms": ms(full, 99),
         "livez_p50_ms": ms(live, 50),
         "livez_p99_ms": ms(live, 99),
-        "client_query_p50_ms": ms(typed, 50),
-        "client_query_p99_ms": ms(typed, 99),
     }
+    for key, v in typed.items():
+        out[f"{key}_p50_ms"], out[f"{key}_p99_ms"] = ms(v, 50), ms(v, 99)
+    for call in ("client_full", "client_query"):
+        out[f"{call}_httpx_over_lean"] = out[f"{call}_httpx_p50_ms"] / out[f"{call}_lean_p50_ms"]
+    return out
 
 
 def fast_path(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
@@ -254,12 +274,13 @@ def batch_http(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
 
 def app_in_process(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
     """The app's own time per controller query (the ASGI call, no HTTP), with the stance
-    fast path and without, requests alternating between two apps of one process."""
+    fast path and without, and with FastAPI's OpenTelemetry check, requests alternating
+    between three apps of one process."""
     from server import ServiceSettings, create_app
 
-    apps = {
-        name: create_app(ServiceSettings(library=library, fast_path=on))
-        for name, on in (("on", True), ("off", False))
+    apps = {  # "on" is the default; "otel" adds FastAPI's OpenTelemetry check per request
+        name: create_app(ServiceSettings(library=library, fast_path=on, otel=otel))
+        for name, on, otel in (("on", True, False), ("off", False, False), ("otel", True, True))
     }
     names = lib.axis_names
     bodies = [
@@ -320,6 +341,7 @@ def app_in_process(lib: tl.StanceLibrary, library: Path, quick: bool) -> dict:
     times = asyncio.run(run())
     med = {f"app_{k}_us": float(np.median(v) * 1e6) for k, v in times.items()}
     med["app_off_over_on"] = med["app_off_us"] / med["app_on_us"]
+    med["app_otel_over_on"] = med["app_otel_us"] / med["app_on_us"]
     return med
 
 
@@ -404,11 +426,18 @@ def main() -> int:
     h = res["http"]
     print(f"\n## sequential HTTP, 1 worker ({h['answer_bytes']} bytes per full answer)")
     for label, key in (
-        ("full answer (httpx)", "full"),
-        ("typed client query", "client_query"),
-        ("/livez", "livez"),
+        ("full answer (httpx.Client, JSON)", "full"),
+        ("/livez (httpx.Client)", "livez"),
+        ("typed client, full answer, lean", "client_full_lean"),
+        ("the same on httpx.HTTPTransport", "client_full_httpx"),
+        ("typed client query, lean", "client_query_lean"),
+        ("the same on httpx.HTTPTransport", "client_query_httpx"),
     ):
-        print(f"{label:22s}p50 {h[key + '_p50_ms']:.3f} ms   p99 {h[key + '_p99_ms']:.3f} ms")
+        print(f"{label:34s}p50 {h[key + '_p50_ms']:.3f} ms   p99 {h[key + '_p99_ms']:.3f} ms")
+    print(
+        f"httpx / lean transport, p50: full answer {h['client_full_httpx_over_lean']:.2f}, "
+        f"query {h['client_query_httpx_over_lean']:.2f}"
+    )
     if args.skip_fast_path:
         res["fast_path"] = None
     else:
@@ -417,6 +446,10 @@ def main() -> int:
         print(
             f"fast path on {a['app_on_us']:.0f} µs   off {a['app_off_us']:.0f} µs   "
             f"off / on {a['app_off_over_on']:.2f}"
+        )
+        print(
+            f"with FastAPI's OpenTelemetry check (HOPPER_OTEL=1) {a['app_otel_us']:.0f} µs   "
+            f"otel / default {a['app_otel_over_on']:.2f}"
         )
         f = res["fast_path"] = fast_path(lib, args.library, args.quick)
         print("\n## stance fast path on / off (two services, requests alternating), p50")

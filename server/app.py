@@ -18,6 +18,7 @@ SIGHUP by asking every worker to reload.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import signal
 import threading
@@ -138,6 +139,13 @@ def _problem_openapi(app: FastAPI) -> None:
     app.openapi = openapi
 
 
+def _telemetry(on: bool) -> dict:
+    """FastAPI's ``telemetry`` argument, where this FastAPI has native OpenTelemetry."""
+    if "telemetry" not in inspect.signature(FastAPI.__init__).parameters:
+        return {}
+    return {"telemetry": {"tracing": on, "metrics": on, "logs": on}}
+
+
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     """A service app for ``settings`` (default: from the environment).
 
@@ -171,6 +179,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         docs_url=None,
         redoc_url=None,
         lifespan=_lifespan(reloader, settings.library),
+        **_telemetry(settings.otel),
     )
     app.state.settings = settings
     app.state.holder = holder

@@ -68,6 +68,13 @@ class ServiceSettings(BaseSettings):
         description="answer valid POST /v1/stance library queries past FastAPI's routing "
         "(server.fastpath); off, every request goes through the route (for comparison)",
     )
+    otel: bool = Field(
+        False,
+        description="FastAPI's native OpenTelemetry instrumentation (FastAPI versions "
+        "that have it): on, requests are traced and measured through the globally "
+        "configured OpenTelemetry providers; off (default), FastAPI skips its check of "
+        "those providers on every request (the service's own metrics are at /metrics)",
+    )
 
 
 @lru_cache

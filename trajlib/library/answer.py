@@ -194,7 +194,7 @@ def serve_nodes(
     p = params
     wanted = tuple(dict.fromkeys(names + MARGIN_CHANNELS + ("ddpsi", "dddpsi")))
     powers = T[:, None] ** np.arange(4)[None, :]  # (m, 4)
-    Yn = np.moveaxis(flat / powers[:, None, :, None], 0, 2)  # (2, 4, m, N)
+    Yn = (flat / powers[:, None, :, None]).transpose(1, 2, 0, 3)  # (2, 4, m, N)
     ch = derived_channels("stance", Yn, 0.0, 0.0, p, wanted)
     # ψ'' = −(m/I_b)·u2·T² is nonlinear in the flat outputs, but its double integral is
     # linear in ψ'': the reference integrates its own ψ'' exactly, and the quadrature
@@ -214,7 +214,7 @@ def serve_nodes(
     else:
         values = np.concatenate([flat[:, :, :3], psi_nodes[:, None]], axis=1)  # (m, 3, 3, N)
         v = hermite_sample(nodes, values, s, 3)  # (m, 3, 4, n)
-        d = np.moveaxis(v[:, :2] / powers[:, None, :, None], 0, 2)
+        d = (v[:, :2] / powers[:, None, :, None]).transpose(1, 2, 0, 3)
         psi, dpsi = psi0[:, None] + v[:, 2, 0], v[:, 2, 1] / T[:, None]
         ch = derived_channels("stance", d, psi, dpsi, p, wanted)
     # Feasibility of what is served, on the interior samples.

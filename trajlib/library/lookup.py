@@ -81,6 +81,7 @@ GRID_EDGE_TOLERANCE = 1e-12  # relative slack on the grid box, for round-off at 
 GROUP_MIN_POINTS = 32  # from this many points on, interpolate cell by cell (see _interpolate_rows)
 NODE_SNAP = 1e-9  # fraction of a cell within which a point is taken to be on the node
 _FLAT = 2 * 4  # [l, γ] × d^k/ds^k, k = 0..3
+_ORDERS = np.arange(3)[:, None, None]  # derivative orders of the boundary vectors
 
 
 class StanceLookup:
@@ -128,6 +129,7 @@ class StanceLookup:
         self._offsets = np.array(np.unravel_index(np.arange(2**d), (2,) * d)).T
         self._strides = np.array([math.prod(shape[j + 1 :]) for j in range(d)], dtype=np.intp)
         self._corner_rows = self._offsets @ self._strides
+        self._upper = self._offsets[None] == 1  # (1, 2^d, d): the corner's upper ends
         # A cell is usable iff all its corners converged, feasible iff all are feasible.
         cshape = tuple(n - 1 for n in shape)
         views = [
@@ -223,9 +225,12 @@ class StanceLookup:
         ------
         OutsideGridError
         """
-        x = self.as_points(points)
+        return self._locate(self.as_points(points))
+
+    def _locate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`locate` of points already checked by :meth:`as_points`."""
         out = (x < self._lo - self._slack) | (x > self._hi + self._slack)
-        if np.any(out):
+        if out.any():
             i, j = np.argwhere(out)[0]
             bounds = (float(self._lo[j]), float(self._hi[j]))
             raise OutsideGridError(
@@ -283,7 +288,7 @@ class StanceLookup:
 
     def _weights(self, cell: np.ndarray, frac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Corner weights (m, 2^d) and corner entry indices (m, 2^d), C order."""
-        w = np.prod(np.where(self._offsets[None] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), 2)
+        w = np.prod(np.where(self._upper, frac[:, None, :], 1.0 - frac[:, None, :]), 2)
         rows = (cell @ self._strides)[:, None] + self._corner_rows[None, :]
         return w, rows
 
@@ -319,7 +324,7 @@ class StanceLookup:
             With ``require_feasible=True``.
         """
         x = self.as_points(points)
-        cell, frac = self.locate(x)
+        cell, frac = self._locate(x)
         self._check_cells(x, cell, self.require_feasible)
         R, c, m, N = self._interpolate_rows(cell, frac), self._cols, x.shape[0], self.s.size
         flat = R[:, c[1] : c[2]].reshape(m, 2, 4, N)
@@ -336,8 +341,8 @@ class StanceLookup:
             self._inputs(x), self.params, self._convention, liftoff_shift
         )
         both = np.stack([start, end]).reshape(2, 3, 2, -1)  # end × order × output × m
-        scale = T[None, None, None, :] ** np.arange(3)[None, :, None, None]
-        return np.moveaxis(both * scale, -1, 0)
+        both *= T ** _ORDERS  # d^k/ds^k = T^k d^k/dt^k
+        return both.transpose(3, 0, 1, 2)
 
     def _dpsi0(self, x: np.ndarray, dpsi0) -> np.ndarray:
         m = x.shape[0]
@@ -414,7 +419,7 @@ class StanceLookup:
         psi0 = self._per_point("psi0", psi0, m)
         shift = self._per_point("liftoff_shift", liftoff_shift, m)
         dpsi0 = self._dpsi0(x, dpsi0)
-        cell, frac = self.locate(x)
+        cell, frac = self._locate(x)
         self._check_cells(x, cell, require)
         # Step 2: one gather and one product for T, the flat samples and the corners' own
         # boundary vectors.
@@ -428,7 +433,7 @@ class StanceLookup:
         corners = R[:, c[4] : c[5]].reshape(m, 2, 3, 2)
         # Step 3: the quintic that moves both ends onto the query's boundary vectors.
         mismatch = self._targets(x, T, shift) - corners  # (m, end, order, output)
-        E = np.moveaxis(mismatch, 3, 1).reshape(m, 2, 6)  # [e0 (3), e1 (3)] per output
+        E = mismatch.transpose(0, 3, 1, 2).reshape(m, 2, 6)  # [e0 (3), e1 (3)] per output
         flat = flat + (E @ self._basis).reshape(m, 2, 4, N)
         idx = tuple(cell.T)
         error = (
