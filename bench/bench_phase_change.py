@@ -8,8 +8,11 @@ BVP controller, each for ``--hops`` hops at noise level 1 on the same seeds, ``-
 times, and prints medians over the runs of the per-run medians:
 
 - the library controller's query through HTTP (``source_time`` of its library-served
-  touchdowns: request, server, transport, parse and the rebuilt trajectory), and the
-  same controller's query on the in-process lookup (what HTTP adds, in a simulation);
+  touchdowns: request, server, transport, parse and the rebuilt trajectory); of it the
+  service's own time per stance request (its ``/metrics`` latency histogram: sum over
+  count, read before and after each run); the same query on ``httpx.HTTPTransport``
+  instead of the client's default lean transport; and the same controller on the
+  in-process lookup (what HTTP adds, in a simulation);
 - the online BVP controller's stance solve (``solver_time``) of the library's own
   problem (its cost, as the library controller's online fallback solves it);
 - each controller's whole touchdown hook (δ search, plan, guard, sampling) and liftoff
@@ -32,6 +35,7 @@ import json
 import sys
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,6 +61,7 @@ from trajlib.sim.noise import NoiseModel  # noqa: E402
 NOISE_LEVEL = 1.0  # multiples of the physical σ
 DEADLINE = 1.0  # s: no answer is discarded as late, so every plan is the library's
 MS = 1e3
+STANCE_LATENCY = "hopper_http_request_duration_seconds"  # server.metrics' histogram
 
 
 def _run(ctl, lib: tl.StanceLibrary, hops: int, seed: int) -> dict[str, list[float]]:
@@ -70,6 +75,17 @@ def _run(ctl, lib: tl.StanceLibrary, hops: int, seed: int) -> dict[str, list[flo
     return {"hops": rec.hops, "td": td, "lo": lo[1:], "stance": stance}  # lo[0]: the start
 
 
+def _server_stance_time(url: str) -> tuple[float, float]:
+    """The service's stance latency histogram: (sum s, count), from /metrics."""
+    text = httpx.get(f"{url}/metrics", timeout=5).text
+    found = {}
+    for line in text.splitlines():
+        for part in ("sum", "count"):
+            if line.startswith(f'{STANCE_LATENCY}_{part}{{endpoint="/v1/stance"}}'):
+                found[part] = float(line.rsplit(" ", 1)[1])
+    return found.get("sum", 0.0), found.get("count", 0.0)
+
+
 def _median_ms(values) -> float:
     return float(np.median(values)) * MS if len(values) else float("nan")
 
@@ -81,21 +97,37 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
     cfg = LibraryControllerConfig.from_library(lib, deadline=DEADLINE)
     bvp_config = library_bvp_config(lib)  # the same problem as the library's
     runs: dict[str, list[float]] = {
-        k: [] for k in ("query", "local", "lib_td", "lib_lo", "solve", "bvp_td", "bvp_lo")
+        k: []
+        for k in (
+            *("query", "server", "query_httpx", "local", "lib_td", "lib_lo"),
+            *("solve", "bvp_td", "bvp_lo"),
+        )
     }
     lookup = tl.StanceLookup(lib)
     counts = {"queries": 0, "library_plans": 0, "touchdowns": 0, "solves": 0}
     with contextlib.ExitStack() as stack:
         url, _ = stack.enter_context(serve(library))
         client = service_client(url, DEADLINE, stack)
+        plain = service_client(url, DEADLINE, stack, transport=httpx.HTTPTransport())
         for _ in range(repeats):
             for seed in seeds:
                 ctl = LibraryController(
                     client, lib.params, gait, cfg, source_errors=source_errors()
                 )
+                before = _server_stance_time(url)
                 r = _run(ctl, lib, hops, seed)
+                after = _server_stance_time(url)
                 served = [s["source_time"] for s in r["stance"] if s["source"] == "library"]
                 runs["query"].append(_median_ms(served))
+                n = after[1] - before[1]
+                runs["server"].append(MS * (after[0] - before[0]) / n if n else float("nan"))
+                ctl = LibraryController(plain, lib.params, gait, cfg, source_errors=source_errors())
+                r_plain = _run(ctl, lib, hops, seed)
+                runs["query_httpx"].append(
+                    _median_ms(
+                        [s["source_time"] for s in r_plain["stance"] if s["source"] == "library"]
+                    )
+                )
                 runs["lib_td"].append(_median_ms(r["td"]))
                 runs["lib_lo"].append(_median_ms(r["lo"]))
                 counts["queries"] += len(served)
@@ -136,6 +168,11 @@ def report(out: dict) -> None:
     )
     print("median over runs of the per-run median, ms:")
     print(f"  library query through HTTP      {m['query']:8.3f}")
+    print(f"  · of it the service's own time  {m['server']:8.3f}   (mean per stance request)")
+    print(
+        f"  the same on httpx.HTTPTransport {m['query_httpx']:8.3f}   "
+        f"httpx / lean {m['query_httpx'] / m['query']:.2f}"
+    )
     print(
         f"  the same, in-process lookup     {m['local']:8.3f}   "
         f"HTTP adds {m['query'] - m['local']:.3f}"

@@ -297,16 +297,19 @@ def source_errors() -> dict:
     }
 
 
-def service_client(url: str, deadline: float, stack: contextlib.ExitStack):
+def service_client(url: str, deadline: float, stack: contextlib.ExitStack, transport=None):
     """A ``ServiceLookup`` whose requests time out after ``deadline`` s, metadata fetched.
 
     The library's metadata (GET /v1/library, ~10 kB, and the connection set-up) is
     fetched under :data:`SETUP_TIMEOUT`; only then is the timeout cut to the deadline.
+    ``transport`` is the client's (default its own, see ``ServiceLookup``).
     """
     from client.http import ServiceLookup
 
     # no retries: a retry waits longer than the deadline; the controller falls back instead
-    client = stack.enter_context(ServiceLookup(url, timeout=SETUP_TIMEOUT, retries=0))
+    client = stack.enter_context(
+        ServiceLookup(url, timeout=SETUP_TIMEOUT, retries=0, transport=transport)
+    )
     client.library_info()
     client.timeout = deadline
     return client
