@@ -15,7 +15,11 @@ for exactly what the client needs:
   none for HEAD, 1xx, 204 and 304;
 * a kept-alive connection that the server has closed while idle (readable before the
   request: an EOF) is replaced before the request is sent, so no request is sent twice;
-  ``Connection: close`` in an answer closes it after the answer.
+  ``Connection: close`` in an answer (or HTTP/1.0) closes it after the answer, and the
+  connections of threads that have ended are closed when another is opened;
+* a streamed request body is read whole and sent with its ``Content-Length``;
+* strict parsing: a three-digit status, one all-digit ``Content-Length``, hexadecimal
+  chunk sizes, header lines with a colon and no space before it.
 
 Failures are httpx's exceptions, so the client's retry policy reads them unchanged:
 ``ConnectError``/``ConnectTimeout``, ``WriteError``/``WriteTimeout``,
@@ -23,8 +27,9 @@ Failures are httpx's exceptions, so the client's retry policy reads them unchang
 HTTP/1.1 or ends early. The connection is dropped after any of them.
 
 Not supported, by design: TLS (``https://`` uses ``httpx.HTTPTransport``), proxies,
-HTTP/2, ``Expect: 100-continue``, streaming request bodies, and trailers (read and
-dropped).
+HTTP/2, ``Expect: 100-continue``, and trailers (read and dropped). A server that answers
+early and closes before the request is sent whole gives ``WriteError`` (httpcore would
+read that answer first); the service does not do that.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ MAX_HEADER_BYTES = 64 * 1024  # an answer's status line and headers, bytes
 _READ = 256 * 1024  # bytes asked of the socket per recv
 _NO_BODY = frozenset((204, 304))
 _HAS_POLL = hasattr(select, "poll")
+_HEX = b"0123456789abcdefABCDEF"
+_BODY_METHODS = frozenset(("POST", "PUT", "PATCH"))  # a Content-Length even when empty
 
 
 class _Connection:
@@ -56,6 +63,7 @@ class _Connection:
             raise httpx.ConnectError(f"connect to {host}:{port}: {exc}") from exc
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.buffer = b""
+        self.owner = threading.current_thread()
 
     def closed_by_peer(self) -> bool:
         """An idle connection that is readable has been closed (or sent garbage)."""
@@ -127,12 +135,10 @@ class _Connection:
         parts = []
         while True:
             size_line = self.read_until(b"\r\n", MAX_HEADER_BYTES)
-            try:
-                size = int(size_line.split(b";", 1)[0].strip(), 16)
-            except ValueError:
-                raise httpx.RemoteProtocolError(f"bad chunk size {size_line[:40]!r}") from None
-            if size < 0:
+            digits = size_line.split(b";", 1)[0].strip()
+            if not digits or digits.strip(_HEX):
                 raise httpx.RemoteProtocolError(f"bad chunk size {size_line[:40]!r}")
+            size = int(digits, 16)
             if size == 0:
                 while self.read_until(b"\r\n", MAX_HEADER_BYTES):  # trailers, dropped
                     pass
@@ -143,12 +149,28 @@ class _Connection:
 
 
 def _head(line: bytes) -> tuple[int, bytes]:
-    """Status code and HTTP version of a status line."""
+    """Status code and HTTP version of a status line (``HTTP/1.x DDD[ reason]``)."""
     version, _, rest = line.partition(b" ")
-    code = rest[:3]
-    if version not in (b"HTTP/1.1", b"HTTP/1.0") or not code.isdigit() or len(code) != 3:
+    code, _, _ = rest.partition(b" ")
+    if version not in (b"HTTP/1.1", b"HTTP/1.0") or len(code) != 3 or not code.isdigit():
         raise httpx.RemoteProtocolError(f"not an HTTP/1.1 status line: {line[:60]!r}")
     return int(code), version
+
+
+def _tokens(value: bytes | None) -> list[bytes]:
+    """The comma-separated tokens of a header value, lower case."""
+    return [t.strip().lower() for t in value.split(b",")] if value else []
+
+
+def _length(headers: list[tuple[bytes, bytes]]) -> int | None:
+    """The body's Content-Length (None if absent); digits only, and one value."""
+    values = {v for k, v in headers if k.lower() == b"content-length"}
+    if not values:
+        return None
+    value = values.pop()
+    if values or not value.isdigit():  # bytes.isdigit: ASCII digits only, no sign
+        raise httpx.RemoteProtocolError(f"bad Content-Length {value[:40]!r}")
+    return int(value)
 
 
 def _headers(block: bytes) -> list[tuple[bytes, bytes]]:
@@ -178,13 +200,22 @@ class KeepAliveTransport(httpx.BaseTransport):
             conn = _Connection(host, port, timeout)
             self._local.conn = conn
             with self._lock:
+                # the connections of threads that have ended are closed here: threads
+                # come and go, and each had its own
+                ended = {c for c in self._open if not c.owner.is_alive()}
+                self._open -= ended
                 self._open.add(conn)
+            for c in ended:
+                c.close()
         return conn
 
-    def _drop(self, conn: _Connection) -> None:
+    def _forget(self, conn: _Connection) -> None:
         conn.close()
         with self._lock:
             self._open.discard(conn)
+
+    def _drop(self, conn: _Connection) -> None:
+        self._forget(conn)
         if getattr(self._local, "conn", None) is conn:
             self._local.conn = None
 
@@ -203,9 +234,16 @@ class KeepAliveTransport(httpx.BaseTransport):
         return response
 
     def _exchange(self, conn: _Connection, request: httpx.Request, timeouts) -> httpx.Response:
+        content = request.read()  # a streamed body is read whole: sent with its length
         lines = [b"%s %s HTTP/1.1" % (request.method.encode(), request.url.raw_path)]
-        lines += [b"%s: %s" % kv for kv in request.headers.raw]
-        message = b"\r\n".join(lines) + b"\r\n\r\n" + request.read()
+        lines += [
+            b"%s: %s" % (k, v)
+            for k, v in request.headers.raw
+            if k.lower() not in (b"transfer-encoding", b"content-length")
+        ]
+        if content or request.method in _BODY_METHODS:
+            lines.append(b"Content-Length: %d" % len(content))
+        message = b"\r\n".join(lines) + b"\r\n\r\n" + content
         sock = conn.sock
         sock.settimeout(timeouts.get("write"))
         try:
@@ -222,18 +260,16 @@ class KeepAliveTransport(httpx.BaseTransport):
             if not 100 <= status < 200:
                 break
         fields = {k.lower(): v for k, v in headers}
-        keep = version == b"HTTP/1.1" and fields.get(b"connection", b"").lower() != b"close"
+        keep = version == b"HTTP/1.1" and b"close" not in _tokens(fields.get(b"connection"))
+        coding = _tokens(fields.get(b"transfer-encoding"))
         if request.method == "HEAD" or status in _NO_BODY:
             body = b""
-        elif b"chunked" in fields.get(b"transfer-encoding", b"").lower():
-            body = conn.read_chunked()
-        elif b"content-length" in fields:
-            try:
-                n = int(fields[b"content-length"])
-            except ValueError:
-                raise httpx.RemoteProtocolError("bad Content-Length") from None
-            if n < 0:
-                raise httpx.RemoteProtocolError("bad Content-Length")
+        elif coding:
+            if coding[-1] != b"chunked":  # RFC 9112 6.3: the body then ends with the connection
+                body, keep = conn.read_to_end(), False
+            else:
+                body = conn.read_chunked()
+        elif (n := _length(headers)) is not None:
             body = conn.read_exactly(n)
         else:
             body, keep = conn.read_to_end(), False

@@ -33,6 +33,7 @@ class Scripted:
         self.requests: list[bytes] = []
         self.connections = 0
         self.lock = threading.Lock()
+        self.closed = threading.Semaphore(0)  # released once per connection the server closed
         self.sock = socket.create_server(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
@@ -66,21 +67,32 @@ class Scripted:
             threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
 
     def _serve(self, conn):
+        try:
+            self._answer_all(conn)
+        finally:
+            conn.close()
+            self.closed.release()
+
+    def _answer_all(self, conn):
         buf = b""
-        with conn:
-            while True:
-                request, buf = self._read_request(conn, buf)
-                if request is None:
+        while True:
+            request, buf = self._read_request(conn, buf)
+            if request is None:
+                return
+            with self.lock:
+                if not self.answers:
                     return
-                with self.lock:
-                    if not self.answers:
-                        return
-                    k = len(self.requests)
-                    self.requests.append(request)
-                    answer = self.answers.pop(0)
-                answer(conn) if callable(answer) else conn.sendall(answer)
-                if k in self.close_after:
-                    return
+                k = len(self.requests)
+                self.requests.append(request)
+                answer = self.answers.pop(0)
+            answer(conn) if callable(answer) else conn.sendall(answer)
+            if k in self.close_after:
+                return
+
+    def wait_closed(self, n: int = 1) -> None:
+        """Until the server has closed ``n`` connections (its FIN is then on the way)."""
+        for _ in range(n):
+            assert self.closed.acquire(timeout=5), "the server did not close the connection"
 
     def close(self):
         self.sock.close()
@@ -127,21 +139,73 @@ VALID = {
     ),
     "HTTP/1.0": b"HTTP/1.0 200 OK\r\nContent-Length: 3\r\n\r\nabc",
     "odd header spacing": b"HTTP/1.1 200 OK\r\nX-C:   spaced  \r\nContent-Length: 1\r\n\r\nz",
+    "304 naming a length": b"HTTP/1.1 304 Not Modified\r\nContent-Length: 9\r\n\r\n",
+    "close among other tokens": (
+        b"HTTP/1.1 200 OK\r\nConnection: keep-alive, Close\r\nContent-Length: 1\r\n\r\nq"
+    ),
+    "no reason phrase": b"HTTP/1.1 200\r\nContent-Length: 2\r\n\r\nok",
 }
+# answers after which the server closes the connection (as the answer announces)
+CLOSES = {"no framing, read to close", "HTTP/1.0", "close among other tokens"}
 
 
 @pytest.mark.parametrize("name", list(VALID))
 def test_a_valid_answer_reads_as_httpx_reads_it(name):
-    got = {}
+    """Each answer, then a second one on the same connection where the first keeps it."""
+    got, connections = {}, {}
+    follow = VALID["content-length"]
     for key, transport in (("lean", KeepAliveTransport()), ("httpx", httpx.HTTPTransport())):
-        server = Scripted([VALID[name]], close_after=[0])
+        server = Scripted([VALID[name], follow], close_after=[0] if name in CLOSES else [])
         try:
-            got[key] = _exchange(transport, server.url, method="POST", content=b'{"a": 1}')
+            got[key] = [
+                _exchange(transport, server.url, method="POST", content=b'{"a": 1}'),
+                _exchange(transport, server.url),
+            ]
             assert server.requests[0].endswith(b'{"a": 1}')
+            connections[key] = server.connections
         finally:
             transport.close()
             server.close()
     assert got["lean"] == got["httpx"]
+    assert connections["lean"] == connections["httpx"]
+
+
+def test_a_repeated_equal_length_frames_the_body():
+    twice = b"HTTP/1.1 200 OK\r\nContent-Length: 1\r\nContent-Length: 1\r\n\r\nr"
+    with serving([twice, VALID["content-length"]]) as (server, t):
+        assert _exchange(t, server.url)[2] == b"r"
+        assert _exchange(t, server.url)[2] == b"hello" and server.connections == 1
+
+
+def test_a_streamed_request_body_is_sent_whole_with_its_length():
+    with serving([VALID["content-length"], VALID["content-length"]]) as (server, t):
+        chunks = (b"ab", b"cd", b"")
+        request = httpx.Request(
+            "POST",
+            server.url + "/x",
+            content=iter(chunks),
+            extensions=_request(server.url).extensions,
+        )
+        assert b"transfer-encoding" in {k.lower() for k, _ in request.headers.raw}
+        response = t.handle_request(request)
+        response.read()
+        assert response.content == b"hello"
+        sent = server.requests[0].lower()
+        assert b"content-length: 4\r\n" in sent and b"transfer-encoding" not in sent
+        assert sent.endswith(b"\r\n\r\nabcd")
+        _exchange(t, server.url, method="POST")  # an empty POST names its length 0
+        assert b"content-length: 0\r\n" in server.requests[1].lower()
+
+
+def test_the_connections_of_ended_threads_are_closed():
+    ok = VALID["content-length"]
+    with serving([ok] * 4) as (server, t):
+        for _ in range(3):
+            worker = threading.Thread(target=lambda: _exchange(t, server.url))
+            worker.start()
+            worker.join(5)
+        _exchange(t, server.url)  # a new connection closes those of the ended threads
+        server.wait_closed(3)  # and the server sees them end
 
 
 def test_a_head_answer_has_no_body_though_it_names_a_length():
@@ -171,7 +235,8 @@ def test_a_connection_the_server_closed_while_idle_is_replaced_before_sending():
     # the server closes after the first answer, silently
     with serving([ok, ok], close_after=[0]) as (server, t):
         assert _exchange(t, server.url)[2] == b"hello"
-        time.sleep(0.05)  # the server's FIN arrives
+        server.wait_closed()
+        time.sleep(0.01)  # loopback: the FIN is in the socket once close() returned
         assert _exchange(t, server.url)[2] == b"hello"
         assert server.connections == 2 and len(server.requests) == 2
 
@@ -195,6 +260,12 @@ BROKEN = {
     "chunk without CRLF": b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n1\r\nab",
     "headers cut short": b"HTTP/1.1 200 OK\r\nContent-Len",
     "headers too long": b"HTTP/1.1 200 OK\r\nX: " + b"a" * (MAX_HEADER_BYTES + 10),
+    "four-digit status": b"HTTP/1.1 2000 OK\r\nContent-Length: 0\r\n\r\n",
+    "signed length": b"HTTP/1.1 200 OK\r\nContent-Length: +5\r\n\r\nhello",
+    "underscored length": b"HTTP/1.1 200 OK\r\nContent-Length: 1_0\r\n\r\n",
+    "two lengths": b"HTTP/1.1 200 OK\r\nContent-Length: 1\r\nContent-Length: 2\r\n\r\nab",
+    "0x chunk size": b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n0x5\r\nhello\r\n",
+    "space before the colon": b"HTTP/1.1 200 OK\r\nX-D : 1\r\nContent-Length: 0\r\n\r\n",
 }
 
 
@@ -226,8 +297,12 @@ def test_a_refused_connection_is_a_connect_error():
 def test_https_is_refused_by_the_lean_transport_and_left_to_httpx():
     with pytest.raises(httpx.UnsupportedProtocol):
         KeepAliveTransport().handle_request(httpx.Request("GET", "https://127.0.0.1:1/x"))
-    assert isinstance(ServiceLookup("https://127.0.0.1:1")._transport, httpx.HTTPTransport)
-    assert isinstance(ServiceLookup("http://127.0.0.1:1")._transport, KeepAliveTransport)
+    with (
+        ServiceLookup("https://127.0.0.1:1") as secure,
+        ServiceLookup("http://127.0.0.1:1") as plain,
+    ):
+        assert isinstance(secure._transport, httpx.HTTPTransport)
+        assert isinstance(plain._transport, KeepAliveTransport)
 
 
 def test_threads_get_their_own_connections():
@@ -246,14 +321,16 @@ def test_the_client_retries_connect_errors_and_maps_timeouts():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-        look = ServiceLookup(f"http://127.0.0.1:{port}", retries=2, backoff=0.001)
-        with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
+        with (
+            ServiceLookup(f"http://127.0.0.1:{port}", retries=2, backoff=0.001) as look,
+            pytest.raises(ServiceUnreachable, match="after 3 attempts"),
+        ):
             look.library_info()
     server = Scripted([lambda conn: time.sleep(1.0)])
     try:
-        look = ServiceLookup(server.url, timeout=0.1, retries=3)
-        with pytest.raises(ServiceTimeout):
-            look.library_info()
+        with ServiceLookup(server.url, timeout=0.1, retries=3) as look:
+            with pytest.raises(ServiceTimeout):
+                look.library_info()
         assert len(server.requests) == 1  # a timeout is not retried
     finally:
         server.close()

@@ -341,7 +341,9 @@ class StanceLookup:
             self._inputs(x), self.params, self._convention, liftoff_shift
         )
         both = np.stack([start, end]).reshape(2, 3, 2, -1)  # end × order × output × m
-        both *= T ** _ORDERS  # d^k/ds^k = T^k d^k/dt^k
+        # d^k/ds^k = T^k d^k/dt^k; not in place: `both` has one column where no boundary
+        # input varies by point (a library whose axes are only T, ψ targets or ψ̇0)
+        both = both * T ** _ORDERS
         return both.transpose(3, 0, 1, 2)
 
     def _dpsi0(self, x: np.ndarray, dpsi0) -> np.ndarray:

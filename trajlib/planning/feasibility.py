@@ -150,8 +150,9 @@ def extremes(
             return np.where(mask, x, -np.inf).max(axis=-1)
 
         loaded = mask & (N > FRICTION_DEADBAND * p.m * p.g)
-    if phase == "stance":  # |T|/N where loaded, else 0 (no division by an unloaded N)
-        ratio = np.divide(np.abs(Tt), N, out=np.zeros(np.shape(N)), where=loaded).max(axis=-1)
+    if phase == "stance":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(loaded, np.abs(Tt) / N, 0.0).max(axis=-1)
         n_min = lowest(N)
     else:
         ratio, n_min = np.zeros(lead), np.zeros(lead)
