@@ -229,6 +229,8 @@ def test_actuator_force_is_newton_along_the_leg_less_spring_and_damper(any_hoppe
     [
         np.array([1.0, np.nan]),
         np.array([[0.0], [np.inf]]),
+        np.array([1.0, np.nan], dtype=np.float32),  # not float64: converted, then checked
+        np.array(["1e4000"], dtype=np.longdouble),  # finite, but beyond float64
         [1.0, float("nan")],
         float("-inf"),
         np.array([1, 2], dtype=np.complex128),

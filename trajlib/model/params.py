@@ -84,10 +84,8 @@ def real_array(name: str, value) -> np.ndarray:
             arr = np.asarray(flat, dtype=float).reshape(arr.shape)
         else:
             raise ParameterError(name, value, "must be finite real numbers")
-    try:
+    with np.errstate(over="ignore"):  # a long double beyond float64 becomes inf: refused below
         arr = arr.astype(float)
-    except OverflowError:
-        raise ParameterError(name, value, "must be finite real numbers") from None
     if not np.all(np.isfinite(arr)):
         raise ParameterError(name, value, "must be finite real numbers")
     return arr
