@@ -306,3 +306,45 @@ def test_real_array_refuses_a_list_numpy_cannot_lay_out():
         real_array("times", value)
     assert (info.value.field, info.value.value) == ("times", value)
     assert info.value.reason == "must be finite real numbers"
+
+
+# --- foot placement (trajlib.model.placement), against the closed forms written out here ---
+
+
+def test_foot_placement_is_raiberts_closed_form():
+    # x_f = ẋ·T_s/2 + k·(ẋ − ẋ_d): faster than wanted puts the foot further ahead
+    assert tl.foot_placement(1.2, 1.0, 0.2, 0.1) == pytest.approx(0.12 + 0.02, abs=1e-15)
+    assert tl.foot_placement(0.8, 1.0, 0.2, 0.1) == pytest.approx(0.08 - 0.02, abs=1e-15)
+    gain = tl.FOOT_PLACEMENT_GAIN
+    got = tl.foot_placement(np.array([1.0, 2.0]), 1.0, 0.3)
+    np.testing.assert_allclose(got, [0.15, 0.3 + gain * 1.0], rtol=0, atol=1e-15)
+
+
+def test_target_angle_is_the_placement_as_an_angle_clipped_to_the_leg(any_hopper):
+    p = any_hopper
+    x_f = 1.0 * 0.2 / 2 + 0.1 * (1.0 - 0.5)  # the gain given, not the default
+    got = tl.target_angle(1.0, 0.5, 0.2, p, k_dx=0.1)
+    assert got == pytest.approx(np.arcsin(x_f / p.l0), rel=1e-14)
+    for sign in (1.0, -1.0):  # far too fast or too slow: |x_f| clipped to max_fraction·l0
+        clipped = tl.target_angle(sign * 50.0, 0.0, 0.2, p, k_dx=0.1, max_fraction=0.3)
+        assert clipped == pytest.approx(sign * np.arcsin(0.3), rel=1e-14)
+
+
+@pytest.mark.parametrize("reach", [np.nan, np.inf, 1.0, -1.0, 1.5])  # x_f in units of l0
+def test_touchdown_angle_refuses_a_foot_out_of_reach(any_hopper, reach):
+    p = any_hopper
+    assert tl.touchdown_angle(0.5 * p.l0, p) == pytest.approx(np.pi / 6, rel=1e-14)
+    with pytest.raises(ParameterError) as info:
+        tl.touchdown_angle(reach * p.l0, p)
+    assert info.value.field == "x_f" and info.value.reason.startswith("must be finite with |x_f|")
+    assert np.array_equal(info.value.value, reach * p.l0, equal_nan=True)
+
+
+def test_flight_inputs_are_zero_leg_force_and_the_leg_inertia_torque(any_hopper):
+    p = any_hopper
+    Y = np.random.default_rng(3).normal(size=(6, 2, 5))  # [l, γ, l̇, γ̇, l̈, γ̈], shape (2, 5)
+    u1, u2 = tl.phase_inputs("flight", Y, p)
+    assert u1.shape == (2, 5) and u1.dtype == float and not np.any(u1)
+    np.testing.assert_allclose(u2, p.J_leg * Y[5] / p.m, rtol=1e-15)
+    with pytest.raises(ValueError, match="`phase` must be 'stance' or 'flight', but got 'air'"):
+        tl.phase_inputs("air", Y, p)
