@@ -112,6 +112,9 @@ def test_apex_vertical_speed_is_torricelli_and_refuses_a_low_apex():
     with pytest.raises(ParameterError, match="at least the CoM height") as info:
         apex_vertical_speed(0.4, 0.45, p)
     assert (info.value.field, info.value.value) == ("apex", 0.4)
+    for apex in (float("nan"), float("inf")):  # not a height either: refused, no NaN out
+        with pytest.raises(ParameterError, match="at least the CoM height"):
+            apex_vertical_speed(apex, 0.45, p)
 
 
 def test_stance_boundary_stores_read_only_float_arrays():
@@ -205,6 +208,22 @@ def test_touchdown_state_stores_floats_and_names_the_refused_field():
             assert info.value.value == value
         if field == "touchdown.gamma" and value is not None:
             assert str(info.value) == f"`{field}` must lie in (−π/2, π/2) rad, but got {value!r}."
+        if field == "touchdown.dy" and value is not None:
+            assert info.value.reason == "must be < 0 m/s (falling)"
+
+
+def test_gait_target_stores_floats_and_names_the_refused_field():
+    gait = tl.GaitTarget(dx=np.int64(1), apex=np.float32(0.75))
+    assert (gait.dx, gait.apex) == (1.0, 0.75)
+    assert all(type(v) is float for v in (gait.dx, gait.apex))
+    for kwargs, field in [
+        ({"dx": float("nan")}, "gait.dx"),
+        ({"apex": 0.0}, "gait.apex"),
+        ({"apex": -0.2}, "gait.apex"),
+    ]:
+        with pytest.raises(ParameterError) as info:
+            tl.GaitTarget(**kwargs)
+        assert info.value.field == field
 
 
 def test_unknown_convention_is_refused_with_the_choices(params):
