@@ -13,7 +13,7 @@ import pytest
 import trajlib as tl
 from trajlib.model.boundary import stance_boundary_arrays
 from trajlib.model.errors import ParameterError
-from trajlib.model.params import real_array
+from trajlib.model.params import check_finite, real_array
 from trajlib.model.placement import apex_vertical_speed, flight_time
 
 
@@ -367,3 +367,14 @@ def test_flight_inputs_are_zero_leg_force_and_the_leg_inertia_torque(any_hopper)
     np.testing.assert_allclose(u2, p.J_leg * Y[5] / p.m, rtol=1e-15)
     with pytest.raises(ValueError, match="`phase` must be 'stance' or 'flight', but got 'air'"):
         tl.phase_inputs("air", Y, p)
+
+
+@pytest.mark.parametrize(
+    ("value", "reason"),
+    [("abc", "must be a real number"), (None, "must be a real number"), (np.inf, "must be finite")],
+)
+def test_check_finite_names_the_field_the_value_and_why(value, reason):
+    assert check_finite("m", np.float32(2.5)) == 2.5
+    with pytest.raises(ParameterError) as info:
+        check_finite("m", value)
+    assert (info.value.field, info.value.value, info.value.reason) == ("m", value, reason)
