@@ -210,3 +210,31 @@ def test_trajectory_rejects_bad_counts_and_angles(look):
     for bad in (float("nan"), float("inf"), "0.1", None):
         with pytest.raises(tl.ParameterError, match="psi0"):
             tl.Trajectory(traj.backend, traj.duration, traj.params, "stance", bad)
+
+
+@pytest.fixture(scope="module")
+def t_only_library(tmp_path_factory):
+    """tests/data/t_only.toml: the stance time the only axis, every boundary input constant."""
+    from pathlib import Path
+
+    from jobs.build_library import main
+
+    out = tmp_path_factory.mktemp("t-only") / "t_only.h5"
+    spec = Path(__file__).parent / "data" / "t_only.toml"
+    assert main(["build", str(spec), "--out", str(out), "--no-progress"]) == 0
+    return tl.read_library(out)
+
+
+def test_a_library_whose_boundary_inputs_are_all_constants_answers_exactly(t_only_library):
+    """One boundary vector serves every point (a regression: scaling it in place failed)."""
+    lib = t_only_library
+    look = tl.StanceLookup(lib)
+    a = look.answer({"T": 0.18})
+    c, p = lib.constants, lib.params
+    flat = a.flat_nodes[0] / 0.18 ** np.arange(4)[:, None]  # d^k/dt^k
+    assert a.duration[0] == pytest.approx(0.18, abs=1e-15)
+    np.testing.assert_allclose(
+        [flat[0, 0, 0], flat[1, 0, 0], flat[0, 1, 0]], [p.l0, c["gamma"], c["dl"]], atol=1e-12
+    )
+    node = look.answer({"T": 0.17})  # a node: the stored solution itself
+    np.testing.assert_array_equal(node.flat_nodes[0], lib.flat[0])
