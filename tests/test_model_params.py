@@ -258,6 +258,7 @@ def test_actuator_force_is_newton_along_the_leg_less_spring_and_damper(any_hoppe
         [[1.0, 2.0], [3.0]],
     ],
 )
+@pytest.mark.filterwarnings("error")  # the long double's overflow is refused, not warned
 def test_real_array_refusals_name_the_field_and_keep_the_value(value):
     with pytest.raises(ParameterError) as info:
         real_array("times", value)
@@ -301,13 +302,16 @@ class _NoArray:
         (True, "must be a finite real number"),
         (None, "must be a finite real number"),
         (10**400, "must be a finite real number"),
+        (np.float64("nan"), "must be a finite real number"),  # a float subclass: real()
+        (np.float32("inf"), "must be a finite real number"),
         (_NoArray(), "must be finite real numbers"),
     ],
 )
 def test_real_array_refuses_scalars_that_are_not_finite_reals(value, reason):
     with pytest.raises(ParameterError) as info:
         real_array("psi0", value)
-    assert (info.value.field, info.value.value, info.value.reason) == ("psi0", value, reason)
+    assert (info.value.field, info.value.reason) == ("psi0", reason)
+    assert info.value.value is value
 
 
 def test_real_array_reads_object_arrays_element_by_element():
@@ -365,6 +369,8 @@ def test_flight_inputs_are_zero_leg_force_and_the_leg_inertia_torque(any_hopper)
     u1, u2 = tl.phase_inputs("flight", Y, p)
     assert u1.shape == (2, 5) and u1.dtype == float and not np.any(u1)
     np.testing.assert_allclose(u2, p.J_leg * Y[5] / p.m, rtol=1e-15)
+    u1, _ = tl.phase_inputs("flight", np.ones((6, 3), dtype=int), p)  # integer input
+    assert u1.dtype == float
     with pytest.raises(ValueError, match="`phase` must be 'stance' or 'flight', but got 'air'"):
         tl.phase_inputs("air", Y, p)
 
