@@ -7,7 +7,7 @@ over no samples are NaN of the leading shape; the report is a plain dictionary.
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 
 import numpy as np
 import pytest
@@ -74,16 +74,7 @@ def test_the_report_as_a_dictionary_has_every_field(solved):
     rep = tl.feasibility(solved.trajectory)
     d = rep.to_dict()
     assert d == asdict(rep)
-    assert set(d) == {
-        "min_normal_force",
-        "max_friction_ratio",
-        "peak_leg_force",
-        "peak_hip_torque",
-        "min_leg_length",
-        "max_leg_length",
-        "margins",
-        "feasible",
-    }
+    assert set(d) == {f.name for f in fields(tl.FeasibilityReport)}
     assert d["peak_hip_torque"] == rep.peak_hip_torque and d["margins"] == rep.margins
 
 
@@ -98,8 +89,8 @@ def test_extremes_by_hand_with_and_without_a_mask(any_hopper):
         "F": np.array([[-5.0, 3.0, 2.0, 1.0], [9.0, -2.0, 1.0, 0.0]]),
         "tau": np.array([[0.1, -0.4, 0.2, 0.3], [0.0, 0.5, -0.6, 0.1]]),
     }
-    ext = extremes("stance", ch, p)
-    expected = {  # row 0: samples 1 and 3 loaded (sample 2 sits on the deadband)
+    mask = np.array([[True, True, True, False], [False, True, True, True]])
+    unmasked = {  # row 0: samples 1 and 3 loaded (sample 2 sits on the deadband)
         "min_normal_force": [0.5 * thr, 4.0 * thr],
         "max_friction_ratio": [max(1.0 / (2 * thr), 3.0 / (3 * thr)), 4.0 / (4 * thr)],
         "peak_leg_force": [5.0, 9.0],
@@ -107,19 +98,16 @@ def test_extremes_by_hand_with_and_without_a_mask(any_hopper):
         "min_leg_length": [0.8, 0.6],
         "max_leg_length": [1.0, 1.1],
     }
-    for k, v in expected.items():
-        np.testing.assert_allclose(ext[k], v, rtol=1e-15, err_msg=k)
-    mask = np.array([[True, True, True, False], [False, True, True, True]])
-    ext = extremes("stance", ch, p, mask)
-    expected = {  # row 0 without sample 3, row 1 without sample 0
-        "min_normal_force": [0.5 * thr, 5.0 * thr],
-        "max_friction_ratio": [1.0 / (2 * thr), 1.0 / (5 * thr)],
-        "peak_leg_force": [5.0, 2.0],
-        "peak_hip_torque": [0.4, 0.6],
-        "min_leg_length": [0.9, 0.6],
-        "max_leg_length": [1.0, 1.1],
-    }
-    for k, v in expected.items():
-        np.testing.assert_allclose(ext[k], v, rtol=1e-15, err_msg=k)
+    masked = dict(  # row 0 without sample 3, row 1 without sample 0
+        unmasked,
+        min_normal_force=[0.5 * thr, 5.0 * thr],
+        max_friction_ratio=[1.0 / (2 * thr), 1.0 / (5 * thr)],
+        peak_leg_force=[5.0, 2.0],
+        min_leg_length=[0.9, 0.6],
+    )
+    for m, expected in ((None, unmasked), (mask, masked)):
+        ext = extremes("stance", ch, p, m)
+        for k, v in expected.items():
+            np.testing.assert_allclose(ext[k], v, rtol=1e-15, err_msg=k)
     none = extremes("stance", ch, p, np.zeros_like(mask))  # no sample counts: NaN
     assert all(np.all(np.isnan(v)) for v in none.values())
