@@ -105,9 +105,12 @@ def test_extremes_by_hand_with_and_without_a_mask(any_hopper):
         peak_leg_force=[5.0, 2.0],
         min_leg_length=[0.9, 0.6],
     )
+    ch3 = {c: v[None] for c, v in ch.items()}  # two leading axes: the samples are the last
     for m, expected in ((None, unmasked), (mask, masked)):
-        ext = extremes("stance", ch, p, m)
-        for k, v in expected.items():
-            np.testing.assert_allclose(ext[k], v, rtol=1e-15, err_msg=k)
+        for channels, m_ in ((ch, m), (ch3, None if m is None else m[None])):
+            ext = extremes("stance", channels, p, m_)
+            for k, v in expected.items():
+                want = np.reshape(v, channels["l"].shape[:-1])
+                np.testing.assert_allclose(ext[k], want, rtol=1e-15, err_msg=k)
     none = extremes("stance", ch, p, np.zeros_like(mask))  # no sample counts: NaN
     assert all(np.all(np.isnan(v)) for v in none.values())
