@@ -114,3 +114,24 @@ def test_extremes_by_hand_with_and_without_a_mask(any_hopper):
                 np.testing.assert_allclose(ext[k], want, rtol=1e-15, err_msg=k)
     none = extremes("stance", ch, p, np.zeros_like(mask))  # no sample counts: NaN
     assert all(np.all(np.isnan(v)) for v in none.values())
+
+
+@pytest.mark.filterwarnings("error")  # the unloaded samples' 0/0 and 1/0 stay silent
+def test_unloaded_samples_are_not_divided_by(params):
+    thr = FRICTION_DEADBAND * params.m * params.g
+    ch = {
+        "grf_n": np.array([0.0, 0.0, 2.0 * thr]),
+        "grf_t": np.array([0.0, 1.0, 1.0]),
+        **{c: np.ones(3) for c in ("l", "F", "tau")},
+    }
+    for mask in (None, np.array([True, True, True])):
+        ext = extremes("stance", ch, params, mask)
+        assert ext["max_friction_ratio"] == pytest.approx(1.0 / (2.0 * thr), rel=1e-15)
+
+
+def test_flight_extremes_have_no_ground_force(params):
+    ch = {c: np.full((2, 3, 5), 2.0) for c in MARGIN_CHANNELS}
+    ext = extremes("flight", ch, params)
+    for name in ("max_friction_ratio", "min_normal_force"):
+        assert ext[name].shape == (2, 3) and not np.any(ext[name]), name
+    assert np.all(ext["peak_leg_force"] == 2.0)
