@@ -19,8 +19,10 @@ from trajlib.planning.feasibility import (
     END_ZONE,
     FRICTION_DEADBAND,
     MARGIN_CHANNELS,
+    NORMAL_FORCE_EPS,
     _check_times,
     extremes,
+    margins_from_extremes,
 )
 
 
@@ -135,3 +137,35 @@ def test_flight_extremes_have_no_ground_force(params):
     for name in ("max_friction_ratio", "min_normal_force"):
         assert ext[name].shape == (2, 3) and not np.any(ext[name]), name
     assert np.all(ext["peak_leg_force"] == 2.0)
+
+
+def test_margins_are_limit_minus_value(any_hopper):
+    p = any_hopper
+    ext = {
+        "min_normal_force": np.array([-0.5, 3.0]),
+        "max_friction_ratio": np.array([0.2, 0.9]),
+        "peak_leg_force": np.array([10.0, 70.0]),
+        "peak_hip_torque": np.array([1.0, 6.0]),
+        "min_leg_length": np.array([0.4, 0.2]),
+        "max_leg_length": np.array([1.0, 1.0]),
+    }
+    m = margins_from_extremes(ext, p)
+    expected = {
+        "normal_force": ext["min_normal_force"] + NORMAL_FORCE_EPS * p.m * p.g,
+        "friction": p.mu - ext["max_friction_ratio"],
+        "leg_force": p.F_max - ext["peak_leg_force"],
+        "hip_torque": p.tau_max - ext["peak_hip_torque"],
+        "leg_length": ext["min_leg_length"] - p.l_min,
+    }
+    assert set(m) == set(expected)
+    for k, v in expected.items():
+        np.testing.assert_allclose(m[k], v, rtol=1e-15, err_msg=k)
+
+
+def test_a_row_with_no_counted_sample_alone_is_nan(params):
+    ch = {c: np.full((1, 2, 4), 3.0) for c in MARGIN_CHANNELS}
+    mask = np.array([[[True, False, True, True], [False] * 4]])
+    ext = extremes("stance", ch, params, mask)
+    for name, v in ext.items():
+        assert v.shape == (1, 2), name
+        assert not np.isnan(v[0, 0]) and np.isnan(v[0, 1]), name
