@@ -209,13 +209,10 @@ class KeepAliveTransport(httpx.BaseTransport):
                 c.close()
         return conn
 
-    def _forget(self, conn: _Connection) -> None:
+    def _drop(self, conn: _Connection) -> None:
         conn.close()
         with self._lock:
             self._open.discard(conn)
-
-    def _drop(self, conn: _Connection) -> None:
-        self._forget(conn)
         if getattr(self._local, "conn", None) is conn:
             self._local.conn = None
 

@@ -43,7 +43,8 @@ class BodySizeLimit:
                 except ValueError:
                     declared = -1
                 if declared > self.max_bytes or declared < 0:
-                    await self._refuse(scope, receive, send, declared)
+                    refused = BodyTooLarge(declared, self.max_bytes)
+                    await refused.response(scope.get("path"))(scope, receive, send)
                     return
         seen = 0
         started = False
@@ -68,10 +69,6 @@ class BodySizeLimit:
         except BodyTooLarge as exc:  # no route's handler answered it (the fast path)
             if not started:
                 await exc.response(scope.get("path"))(scope, receive, send)
-
-    async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: int) -> None:
-        response = BodyTooLarge(size, self.max_bytes).response(scope.get("path"))
-        await response(scope, receive, send)
 
 
 class ConcurrencyLimit:
