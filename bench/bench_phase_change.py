@@ -37,6 +37,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -77,13 +78,18 @@ def _run(ctl, lib: tl.StanceLibrary, hops: int, seed: int) -> dict[str, list[flo
 
 def _server_stance_time(url: str) -> tuple[float, float]:
     """The service's stance latency histogram: (sum s, count), from /metrics."""
-    text = httpx.get(f"{url}/metrics", timeout=5).text
-    found = {}
-    for line in text.splitlines():
-        for part in ("sum", "count"):
-            if line.startswith(f'{STANCE_LATENCY}_{part}{{endpoint="/v1/stance"}}'):
-                found[part] = float(line.rsplit(" ", 1)[1])
-    return found.get("sum", 0.0), found.get("count", 0.0)
+    found = {"sum": 0.0, "count": 0.0}
+    for family in text_string_to_metric_families(httpx.get(f"{url}/metrics", timeout=5).text):
+        for sample in family.samples:
+            part = sample.name.removeprefix(f"{STANCE_LATENCY}_")
+            if part in found and sample.labels.get("endpoint") == "/v1/stance":
+                found[part] = sample.value
+    return found["sum"], found["count"]
+
+
+def _served_ms(run: dict) -> float:
+    """Median time (ms) of a run's stance plans that the library's source served."""
+    return _median_ms([s["source_time"] for s in run["stance"] if s["source"] == "library"])
 
 
 def _median_ms(values) -> float:
@@ -117,27 +123,22 @@ def measure(library: Path, hops: int, seeds: list[int], repeats: int) -> dict:
                 before = _server_stance_time(url)
                 r = _run(ctl, lib, hops, seed)
                 after = _server_stance_time(url)
-                served = [s["source_time"] for s in r["stance"] if s["source"] == "library"]
-                runs["query"].append(_median_ms(served))
+                runs["query"].append(_served_ms(r))
                 n = after[1] - before[1]
                 runs["server"].append(MS * (after[0] - before[0]) / n if n else float("nan"))
-                ctl = LibraryController(plain, lib.params, gait, cfg, source_errors=source_errors())
-                r_plain = _run(ctl, lib, hops, seed)
-                runs["query_httpx"].append(
-                    _median_ms(
-                        [s["source_time"] for s in r_plain["stance"] if s["source"] == "library"]
-                    )
-                )
                 runs["lib_td"].append(_median_ms(r["td"]))
                 runs["lib_lo"].append(_median_ms(r["lo"]))
-                counts["queries"] += len(served)
+                counts["queries"] += sum(s["source"] == "library" for s in r["stance"])
                 counts["library_plans"] += ctl.sources["library"]
                 counts["touchdowns"] += len(r["td"])
+                on_httpx = LibraryController(
+                    plain, lib.params, gait, cfg, source_errors=source_errors()
+                )
+                runs["query_httpx"].append(_served_ms(_run(on_httpx, lib, hops, seed)))
                 # the same controller on the in-process lookup: what the query costs
                 # without HTTP, inside the same simulation
-                here = _run(LibraryController(lookup, lib.params, gait, cfg), lib, hops, seed)
-                local = [s["source_time"] for s in here["stance"] if s["source"] == "library"]
-                runs["local"].append(_median_ms(local))
+                here = LibraryController(lookup, lib.params, gait, cfg)
+                runs["local"].append(_served_ms(_run(here, lib, hops, seed)))
                 b = _run(BVPController(lib.params, gait, bvp_config), lib, hops, seed)
                 runs["solve"].append(_median_ms([s["solver_time"] for s in b["stance"]]))
                 runs["bvp_td"].append(_median_ms(b["td"]))
