@@ -155,5 +155,6 @@ def run_shards(
         workers=workers,
         scheduler=scheduler,
         shared=spec,
-        key=lambda t: f"hopper-shard-{spec.sha256[:16]}-{t.name}",  # same key = same task
+        # same key = same task: the layout's hash, since a task's flat ids depend on it
+        key=lambda t: f"hopper-shard-{spec.layout_sha256[:16]}-{t.name}",
     )

@@ -195,8 +195,20 @@ class GridSpec:
 
     @property
     def sha256(self) -> str:
-        """Hash of everything that determines the data (not the name or description)."""
+        """Hash of everything that determines the data (not the name or description).
+
+        The axis order is not part of it (``to_dict`` is hashed with sorted keys): two specs
+        that differ only in it describe the same library.
+        """
         return spec_digest(self.to_dict())
+
+    @property
+    def layout_sha256(self) -> str:
+        """:attr:`sha256` and the axis order, which fixes what a flat grid index means.
+
+        Shard results are stored by flat index, so they are only valid for this layout.
+        """
+        return hashlib.sha256(f"{self.sha256}:{','.join(self.axis_names)}".encode()).hexdigest()
 
     def inputs(self, point: np.ndarray) -> dict[str, float]:
         """All problem inputs at one grid point ``point`` (d,) in axis order."""
@@ -245,7 +257,8 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
     """Apply ``KEY.PATH=VALUE`` overrides (VALUE in TOML syntax, else a string) to a raw spec.
 
     Examples: ``cost.rho_u=1e3``, ``axes.gamma.count=3``, ``axes.dx.values=[0.3, 0.4]``,
-    ``constants.gait_apex=0.9``. Setting ``axes.NAME=false`` removes an axis.
+    ``constants.gait_apex=0.9``. Setting ``axes.NAME=false`` removes an axis (one that
+    is not there is an error, so that a misspelling never keeps every axis).
     """
     out = copy.deepcopy(raw)
     for item in overrides:
@@ -260,7 +273,12 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
                 raise GridSpecError(f"override {item!r}: `{p}` is not a table.")
         value = _parse_value(text.strip())
         if parts[0] == "axes" and len(parts) == 2 and value is False:
-            node.pop(parts[-1], None)
+            if parts[1] not in node:  # a misspelled axis never silently keeps every axis
+                raise GridSpecError(
+                    f"override {item!r}: there is no axis `{parts[1]}` to remove; "
+                    f"the axes are {sorted(node)}."
+                )
+            del node[parts[1]]
             continue
         if parts[0] == "axes" and len(parts) == 3 and parts[2] in ("start", "stop", "count"):
             node.pop("values", None)

@@ -196,6 +196,12 @@ def work_dir_spec(directory: str | os.PathLike) -> str | None:
     return stored
 
 
+def _stored_axes(spec_file: Path) -> list[str] | None:
+    """The axis order a work directory's shards were written in; ``None`` if not recorded."""
+    axes = json.loads(spec_file.read_text()).get("axes")  # readable: work_dir_spec read it
+    return axes if isinstance(axes, list) else None
+
+
 class ShardStore:
     """Finished shard results of one spec in a work directory.
 
@@ -208,7 +214,8 @@ class ShardStore:
     Raises
     ------
     WorkDirError
-        If the directory holds shards of another spec.
+        If the directory holds shards of another spec, or of this one with its axes in
+        another order.
     """
 
     def __init__(self, directory: str | os.PathLike, spec: GridSpec):
@@ -217,16 +224,24 @@ class ShardStore:
         self.dir.mkdir(parents=True, exist_ok=True)
         spec_file = self.dir / SPEC_FILE
         stored = work_dir_spec(self.dir)
-        if stored is not None:
-            if stored != spec.sha256:
-                raise WorkDirError(
-                    f"work directory {str(self.dir)!r} holds shards of another grid spec "
-                    f"(sha256 {stored[:12]}, this one {spec.sha256[:12]}); "
-                    "remove it or use --restart."
-                )
-        else:
+        if stored is not None and stored != spec.sha256:
+            raise WorkDirError(
+                f"work directory {str(self.dir)!r} holds shards of another grid spec "
+                f"(sha256 {stored[:12]}, this one {spec.sha256[:12]}); "
+                "remove it or use --restart."
+            )
+        axes = _stored_axes(spec_file) if stored is not None else None
+        if axes is not None and axes != list(spec.axis_names):
+            raise WorkDirError(
+                f"work directory {str(self.dir)!r} holds shards of this grid spec with its "
+                f"axes in another order ({axes}, this one {list(spec.axis_names)}); a shard's "
+                "flat indices mean other points there. Remove it or use --restart."
+            )
+        if axes is None:  # new, or written before the axis order was stored
             text = json.dumps(
-                {"sha256": spec.sha256, "spec": spec.to_dict()}, indent=1, sort_keys=True
+                {"sha256": spec.sha256, "axes": list(spec.axis_names), "spec": spec.to_dict()},
+                indent=1,
+                sort_keys=True,
             )
             _atomic_write(spec_file, lambda fh: fh.write(text.encode()))
 
@@ -237,7 +252,7 @@ class ShardStore:
         """Write one shard's result atomically (idempotent: a rerun writes the same data)."""
         payload = dict(result)
         payload["_ids"] = task.ids
-        payload["_spec"] = np.frombuffer(self.spec.sha256.encode(), dtype=np.uint8)
+        payload["_spec"] = np.frombuffer(self.spec.layout_sha256.encode(), dtype=np.uint8)
         _atomic_write(self.path(task), lambda fh: np.savez(fh, **payload))
 
     def load(self, task: ShardTask) -> dict[str, np.ndarray] | None:
@@ -250,7 +265,7 @@ class ShardStore:
                 data = {k: z[k] for k in z.files}
         except (OSError, ValueError, EOFError):
             return None
-        if bytes(data.pop("_spec")).decode() != self.spec.sha256 or not np.array_equal(
+        if bytes(data.pop("_spec")).decode() != self.spec.layout_sha256 or not np.array_equal(
             data.pop("_ids"), task.ids
         ):
             return None

@@ -893,13 +893,8 @@ def test_override_can_add_an_axis():
     assert spec.axes[3] == AxisSpec("T", (0.2, 0.3), "s")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="removing an axis that does not exist (a misspelled `axes.NAME=false`) is silently "
-    "ignored, against 'unknown keys are errors'",
-)
 def test_removing_a_missing_axis_is_refused():
-    with pytest.raises(GridSpecError, match="gama"):
+    with pytest.raises(GridSpecError, match=r"no axis `gama` to remove; the axes are \['dl', "):
         load_spec(TINY, ["axes.gama=false"])
 
 

@@ -22,7 +22,7 @@ import pytest
 
 from jobs.build_library import EXIT_INVALID, EXIT_LIBRARY, EXIT_OK, EXIT_SPEC, build
 from jobs.grid import GridSpecError, apply_overrides, load_spec, parse_spec
-from jobs.shards import ShardStore
+from jobs.shards import ShardStore, WorkDirError, plan_grid
 from trajlib import ParameterError
 from trajlib.library import (
     IncompleteLibraryError,
@@ -362,6 +362,49 @@ def test_up_to_date_rerun_keeps_an_unfinished_build_of_another_spec(finished, tm
     ShardStore(parts, other)  # the work directory of another, unfinished build
     rep = build(load_spec(TINY), out, workers=1)
     assert rep.up_to_date and not rep.removed_parts and (parts / "spec.json").exists()
+
+
+CUBE = ["axes.gamma.count=2", "heldout.midpoints=false", "heldout.random_points=0"]
+
+
+def test_a_work_directory_resumes_only_in_its_own_axis_order(tmp_path):
+    """Shards hold flat grid indices: in another axis order those name other points.
+
+    On a 2 x 2 x 2 grid both orders have the same shards with the same indices, so only
+    the recorded order tells them apart (without it a resumed build published durations
+    0.9 ms off a fresh build's, and passed validation).
+    """
+    raw = apply_overrides(tomllib.loads(TINY.read_text()), CUBE)
+    spec = parse_spec(raw)
+    raw["axes"] = dict(reversed(raw["axes"].items()))
+    other = parse_spec(raw)
+    assert other.axis_names == spec.axis_names[::-1] and other.shape == spec.shape == (2, 2, 2)
+    assert other.sha256 == spec.sha256  # the same library...
+    assert other.layout_sha256 != spec.layout_sha256  # ...laid out otherwise
+    tasks = plan_grid(other)
+    assert [(t.name, t.ids.tolist()) for t in tasks] == [
+        (t.name, t.ids.tolist()) for t in plan_grid(spec)
+    ]
+    assert not np.array_equal(tasks[0].points, plan_grid(spec)[0].points)
+    out = tmp_path / "cube.h5"
+    assert build(spec, out, workers=1, keep_parts=True).solved == 8
+    work = out.with_name(out.name + PARTS)
+    with pytest.raises(WorkDirError, match=r"axes in another order \(\['gamma', 'dx', 'dl'\]"):
+        ShardStore(work, other)
+    assert all(ShardStore(work, spec).load(t) is not None for t in tasks)
+    # A work directory whose spec.json has no axis order (written by an earlier version):
+    # its shards are solved again, never taken for the other order's points.
+    meta = json.loads((work / "spec.json").read_text())
+    del meta["axes"]
+    (work / "spec.json").write_text(json.dumps(meta))
+    store = ShardStore(work, other)
+    assert [store.load(t) for t in tasks] == [None] * len(tasks)
+    assert json.loads((work / "spec.json").read_text())["axes"] == ["dl", "dx", "gamma"]
+    out.unlink()
+    resumed = build(other, out, workers=1)
+    assert resumed.solved == 8  # nothing taken from the shards of the other order
+    fresh = read_library(build(other, tmp_path / "fresh.h5", workers=1).path)
+    np.testing.assert_array_equal(read_library(out).duration, fresh.duration)
 
 
 # --- item 6: a typo must not replace a good library ------------------------------------------
