@@ -1,0 +1,261 @@
+"""The lookup's bookkeeping (trajlib.library.lookup) against values written out here.
+
+What the boundary tests leave implicit: the grid box and its round-off slack, where a point
+falls on a uniform and a non-uniform axis, the options a single query and a list of
+trajectories pass on (ψ0, ψ̇0 and the liftoff shift must show up in the trajectory's own
+boundary values), the error estimate read per cell, the attitude flag read from the grid
+spec, and the online solve's time limit. The committed 1.2.0 library is the grid
+(γ × ẋ × l̇ = 3 × 2 × 2, ψ̇0 = 0, no attitude targets).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import trajlib as tl
+from trajlib.library import ERROR_CHANNELS, MARGIN_NAMES, read_library
+from trajlib.library.lookup import GRID_EDGE_TOLERANCE, StanceLookup
+from trajlib.model.errors import ParameterError
+from trajlib.planning.feasibility import extremes, margins_from_extremes
+
+COMMITTED = Path(__file__).parent / "data" / "stance-library-1.2.0.h5"
+
+
+@pytest.fixture(scope="module")
+def lib():
+    return read_library(COMMITTED)
+
+
+@pytest.fixture(scope="module")
+def look(lib):
+    return StanceLookup(lib)
+
+
+@pytest.fixture(scope="module")
+def middle(lib):
+    """A point inside the first cell, off every node."""
+    return np.array([a.values[0] + 0.37 * (a.values[1] - a.values[0]) for a in lib.axes])
+
+
+# --- the grid box ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("end", [0, -1])
+def test_the_box_has_a_relative_slack_of_round_off(lib, look, end):
+    """Inside by the slack: answered as the edge; outside by three times it: refused."""
+    for j, axis in enumerate(lib.axes):
+        edge = float(axis.values[end])
+        out = 1.0 if end == -1 else -1.0
+        slack = GRID_EDGE_TOLERANCE * max(abs(axis.values[0]), abs(axis.values[-1]))
+        x = np.array([a.values[1] for a in lib.axes], dtype=float)
+        x[j] = edge + out * 0.5 * slack
+        cell, frac = look.locate(x[None])
+        assert frac[0, j] == (1.0 if end == -1 else 0.0)
+        x[j] = edge + out * 3 * slack
+        with pytest.raises(tl.OutsideGridError) as err:
+            look.locate(x[None])
+        assert err.value.axis == axis.name and err.value.value == x[j]
+        assert err.value.bounds == (float(axis.values[0]), float(axis.values[-1]))
+
+
+def _with_axis(lib, j, values):
+    axes = list(lib.axes)
+    axes[j] = replace(axes[j], values=np.asarray(values, dtype=float))
+    return replace(lib, axes=tuple(axes))
+
+
+@pytest.mark.parametrize("offset", [1e-9, 3e-12])
+def test_a_nearly_uniform_axis_is_located_by_its_own_nodes(lib, offset):
+    """γ's middle node moved by `offset`: the position comes from the nodes, not a step."""
+    g = lib.axes[0].values
+    moved = [g[0], g[1] + offset, g[2]]
+    look = StanceLookup(_with_axis(lib, 0, moved))
+    x = np.array([[g[1] + offset / 2, lib.axes[1].values[0], lib.axes[2].values[0]]])
+    cell, frac = look.locate(x)
+    assert cell[0].tolist() == [0, 0, 0]
+    expected = (x[0, 0] - moved[0]) / (moved[1] - moved[0])
+    assert frac[0, 0] == pytest.approx(expected, rel=0, abs=1e-15)
+    assert frac[0, 0] != pytest.approx((x[0, 0] - g[0]) / (g[1] - g[0]), rel=0, abs=1e-12)
+
+
+def test_a_uniform_axis_puts_a_node_on_its_node(lib, look):
+    g = lib.axes[0].values
+    x = np.array([[g[1] * (1 + 1e-15), lib.axes[1].values[1], lib.axes[2].values[0]]])
+    cell, frac = look.locate(x)
+    assert cell[0].tolist() == [1, 0, 0] and frac[0].tolist() == [0.0, 1.0, 0.0]
+
+
+# --- what query and trajectories pass on ----------------------------------------------------
+
+
+def test_query_carries_the_body_angle_rate_and_liftoff_shift(lib, look, middle):
+    base = look.query(middle)
+    r = look.query(middle, psi0=0.2, dpsi0=0.3, liftoff_shift=0.02)
+    tr, T = r.trajectory, r.trajectory.duration
+    assert T == base.trajectory.duration  # no attitude targets: the stance is the same
+    start = tr.evaluate([0.0], ("psi", "dpsi", "gamma"))
+    assert start["psi"][0] == pytest.approx(0.2, abs=1e-14)
+    assert start["dpsi"][0] == pytest.approx(0.3, abs=1e-12)
+    end = tr.evaluate([T], ("gamma", "psi"))
+    assert end["gamma"][0] == pytest.approx(-middle[0] + 0.02, abs=1e-9)
+    # ψ̇0 adds its drift ψ̇0·t; the shift changes the stance itself
+    shifted = look.query(middle, liftoff_shift=0.02).trajectory
+    assert end["psi"][0] == pytest.approx(
+        0.2 + 0.3 * T + shifted.evaluate([T], ("psi",))["psi"][0], abs=1e-12
+    )
+
+
+def test_query_margins_are_those_of_its_own_nodes(lib, look, middle):
+    r = look.query(middle, liftoff_shift=0.02)
+    t = r.trajectory.uniform_times(lib.s.size)[1:-1]  # the interior nodes
+    ch = r.trajectory.evaluate(t, ("l", "F", "tau", "grf_n", "grf_t"))
+    expected = margins_from_extremes(extremes("stance", ch, lib.params), lib.params)
+    assert set(r.sample_margins) == set(MARGIN_NAMES)
+    for k in MARGIN_NAMES:
+        assert r.sample_margins[k] == pytest.approx(float(expected[k]), rel=1e-9, abs=1e-9), k
+
+
+def test_query_refuses_two_points_and_bad_options(look, middle):
+    with pytest.raises(ParameterError) as err:
+        look.query(np.stack([middle, middle]))
+    assert (err.value.field, err.value.value) == ("point", (2, 3))
+    assert err.value.reason == "is expected to be one point"
+    for name in ("psi0", "liftoff_shift"):
+        with pytest.raises(ParameterError) as err:
+            look.query(middle, **{name: float("nan")})
+        assert err.value.field == name
+
+
+def test_trajectories_carry_the_options_for_every_point(lib, look, middle):
+    g = lib.axes[0].values
+    points = np.stack([middle, [g[1], lib.axes[1].values[1], lib.axes[2].values[0]]])
+    trs = look.trajectories(points, psi0=-0.1, dpsi0=0.25, liftoff_shift=-0.015)
+    assert len(trs) == 2
+    for tr, x in zip(trs, points, strict=True):
+        start = tr.evaluate([0.0], ("psi", "dpsi"))
+        assert start["psi"][0] == pytest.approx(-0.1, abs=1e-14)
+        assert start["dpsi"][0] == pytest.approx(0.25, abs=1e-12)
+        end = tr.evaluate([tr.duration], ("gamma",))["gamma"][0]
+        assert end == pytest.approx(-x[0] - 0.015, abs=1e-9)
+
+
+# --- the per-cell data --------------------------------------------------------------------
+
+
+def test_interpolate_returns_the_stored_node_data_and_cell(lib, look):
+    a = [ax.values for ax in lib.axes]
+    got = look.interpolate([[a[0][2], a[1][1], a[2][0]]])
+    assert got.cell.tolist() == [[1, 0, 0]]
+    np.testing.assert_array_equal(got.psi[0], lib.psi[2, 1, 0])
+    np.testing.assert_array_equal(got.flat[0], lib.flat[2, 1, 0])
+    assert got.duration[0] == lib.duration[2, 1, 0]
+
+
+def test_error_estimate_is_the_cell_s_or_none(lib, middle):
+    error = np.asarray(lib.heldout.cell_error, dtype=float).copy()
+    error[0, 0, 0, 1] = np.nan  # no estimate of one channel in the first cell
+    error[1, 0, 0] = [1e-3 * (k + 1) for k in range(len(ERROR_CHANNELS))]
+    look = StanceLookup(replace(lib, heldout=replace(lib.heldout, cell_error=error)))
+    other = middle.copy()
+    other[0] = lib.axes[0].values[1] + 0.5 * (lib.axes[0].values[2] - lib.axes[0].values[1])
+    first, second = look.error_estimate(np.stack([middle, other]))
+    assert first == {
+        ch: (None if k == 1 else float(error[0, 0, 0, k])) for k, ch in enumerate(ERROR_CHANNELS)
+    }
+    assert second == {ch: 1e-3 * (k + 1) for k, ch in enumerate(ERROR_CHANNELS)}
+    bare = StanceLookup(replace(lib, heldout=None))
+    assert bare.error_estimate(np.stack([middle, other])) == [dict.fromkeys(ERROR_CHANNELS)] * 2
+    assert np.isnan(bare.answer(middle[None]).error).all()
+
+
+def test_the_attitude_flag_is_read_from_the_grid_spec(lib, middle):
+    spec = dict(lib.grid_spec)
+    with_targets = StanceLookup(replace(lib, grid_spec={**spec, "problem": {"attitude": True}}))
+    with pytest.raises(ParameterError) as err:
+        with_targets.answer(middle[None], dpsi0=0.5)
+    assert err.value.field == "dpsi0" and "must equal the library's constant 0.0" in str(err.value)
+    with_targets.answer(middle[None], dpsi0=0.0)  # the stored rate is valid
+    for grid_spec in (spec, {k: v for k, v in spec.items() if k != "problem"}):
+        plain = StanceLookup(replace(lib, grid_spec=grid_spec))
+        assert plain.answer(middle[None], dpsi0=0.5).psi_nodes[0, 1, 0] == pytest.approx(
+            0.5 * plain.answer(middle[None]).duration[0], rel=1e-12
+        )
+
+
+def test_a_library_with_failed_entries_builds_its_lookup_silently(lib):
+    failed = lib.duration.copy()
+    failed[0, 0, 0] = np.nan
+    flat = lib.flat.copy()
+    flat[0, 0, 0] = np.nan
+    records = {**lib.records, "status": lib.records["status"].copy()}
+    records["status"][0, 0, 0] = 1
+    broken = replace(lib, duration=failed, flat=flat, records=records)
+    assert not broken.converged[0, 0, 0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a division by a failed entry's T = 0 would warn
+        look = StanceLookup(broken)
+    assert not look.cell_ok[0, 0, 0] and look.cell_ok[1, 0, 0]
+
+
+# --- the online solve -------------------------------------------------------------------------
+
+
+def test_online_solve_keeps_its_time_limit(look, middle):
+    with pytest.raises(tl.OnlineSolveError) as err:
+        look.solve(middle, time_limit=1e-9)
+    assert err.value.status == tl.SolveStatus.TIMEOUT
+    assert err.value.detail and err.value.detail in str(err.value)
+    assert look.solve(middle, time_limit=30.0).source == "solver"
+
+
+# --- the served answer ----------------------------------------------------------------------
+
+
+def test_an_answer_says_it_came_from_the_library_and_reads_its_estimate(lib, middle):
+    error = np.asarray(lib.heldout.cell_error, dtype=float).copy()
+    error[0, 0, 0, 0] = np.nan
+    look = StanceLookup(replace(lib, heldout=replace(lib.heldout, cell_error=error)))
+    a = look.answer(middle[None])
+    assert a.source == "library"
+    assert a.error_estimate(0) == {
+        ch: (None if k == 0 else float(error[0, 0, 0, k])) for k, ch in enumerate(ERROR_CHANNELS)
+    }
+
+
+def test_margins_at_explicit_times_count_every_interior_time(lib, look, middle):
+    """Explicit times are all checked when inside (0, T); only the ends are left out."""
+    T = look.answer(middle[None]).duration[0]
+    for times in ([0.5 * T, 0.9 * T], [0.0, 0.5 * T, T], [0.3 * T]):
+        a = look.answer(middle[None], times=times)
+        inner = [k for k, t in enumerate(times) if 0 < t < T]
+        ch = {c: a.channels[c][:, inner] for c in ("l", "F", "tau", "grf_n", "grf_t")}
+        expected = margins_from_extremes(extremes("stance", ch, lib.params), lib.params)
+        for k in MARGIN_NAMES:
+            assert a.margins[k][0] == expected[k][0], (times, k)
+
+
+def test_the_body_angle_is_the_double_integral_of_its_acceleration(lib, look, middle):
+    """ψ(t) = ψ0 + ψ̇0·t + ∫∫ ψ̈: the quadrature against Simpson on a fine resampling."""
+    from scipy.integrate import cumulative_simpson
+
+    psi0, rate0 = 0.1, -0.4
+    tr = look.query(middle, psi0=psi0, dpsi0=rate0, liftoff_shift=0.02).trajectory
+    t = np.linspace(0.0, tr.duration, 4001)
+    ch = tr.evaluate(t, ("psi", "dpsi", "ddpsi"))
+    rate = rate0 + cumulative_simpson(ch["ddpsi"], x=t, initial=0.0)
+    angle = psi0 + cumulative_simpson(rate, x=t, initial=0.0)
+    nodes = slice(None, None, (t.size - 1) // (lib.s.size - 1))  # the served nodes
+    assert np.allclose(t[nodes] / tr.duration, lib.s, rtol=0, atol=1e-15)
+    # measured: 2.5e-7 and 3.5e-8, the node quadrature's cubic Hermite against Simpson on
+    # ψ̈ of the interpolated flat outputs (the same with 4x more samples)
+    np.testing.assert_allclose(ch["dpsi"][nodes], rate[nodes], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(ch["psi"][nodes], angle[nodes], rtol=0, atol=2e-7)
+    # what the quadrature adds to the interpolated corners' ψ (2e-3 rad) is far above that
+    ref = look.interpolate(middle[None]).psi[0]
+    T = tr.duration
+    assert np.max(np.abs(psi0 + rate0 * T * lib.s + ref[0] - ch["psi"][nodes])) > 1e-3
