@@ -19,7 +19,8 @@ import pytest
 
 import trajlib as tl
 from trajlib.library import ERROR_CHANNELS, MARGIN_NAMES, read_library
-from trajlib.library.lookup import GRID_EDGE_TOLERANCE, StanceLookup
+from trajlib.library.answer import MAX_SAMPLES, MIN_SAMPLES, TIME_TOLERANCE, sample_times
+from trajlib.library.lookup import GRID_EDGE_TOLERANCE, GROUP_MIN_POINTS, StanceLookup
 from trajlib.model.errors import ParameterError
 from trajlib.planning.feasibility import extremes, margins_from_extremes
 
@@ -110,10 +111,24 @@ def test_query_carries_the_body_angle_rate_and_liftoff_shift(lib, look, middle):
     )
 
 
-def test_query_margins_are_those_of_its_own_nodes(lib, look, middle):
-    r = look.query(middle, liftoff_shift=0.02)
+@pytest.mark.parametrize("where", ["middle", "first interior node"])
+def test_query_margins_are_those_of_its_own_nodes(lib, look, middle, where):
+    """Every interior node counts: the smallest normal force is on the last interior node at
+    the middle point, and on the first one at a fast touchdown (a steep l̇)."""
+    if where == "middle":
+        x, first = middle, False
+    else:
+        x = np.array(
+            [
+                a.values[0] + f * (a.values[-1] - a.values[0])
+                for a, f in zip(lib.axes, (0.05, 0.05, 0.95), strict=True)
+            ]
+        )
+        first = True
+    r = look.query(x, liftoff_shift=0.02 if not first else 0.0)
     t = r.trajectory.uniform_times(lib.s.size)[1:-1]  # the interior nodes
     ch = r.trajectory.evaluate(t, ("l", "F", "tau", "grf_n", "grf_t"))
+    assert (np.argmin(ch["grf_n"]) == 0) == first
     expected = margins_from_extremes(extremes("stance", ch, lib.params), lib.params)
     assert set(r.sample_margins) == set(MARGIN_NAMES)
     for k in MARGIN_NAMES:
@@ -259,3 +274,145 @@ def test_the_body_angle_is_the_double_integral_of_its_acceleration(lib, look, mi
     ref = look.interpolate(middle[None]).psi[0]
     T = tr.duration
     assert np.max(np.abs(psi0 + rate0 * T * lib.s + ref[0] - ch["psi"][nodes])) > 1e-3
+
+
+# --- requested times --------------------------------------------------------------------------
+
+
+def test_sample_times_refusals_name_the_field_value_and_range():
+    nodes, T = np.linspace(0.0, 1.0, 5), np.array([0.25, 0.5])
+    cases = [
+        (dict(samples=5, times=[0.1]), "times", [0.1], "cannot be given together with `samples`"),
+        (dict(times=[[0.1]]), "times", (1, 1), f"must be a list of 1 to {MAX_SAMPLES} times, s"),
+        (dict(times=[]), "times", (0,), f"must be a list of 1 to {MAX_SAMPLES} times, s"),
+        (
+            dict(times=np.zeros(MAX_SAMPLES + 1)),
+            "times",
+            (MAX_SAMPLES + 1,),
+            f"must be a list of 1 to {MAX_SAMPLES} times, s",
+        ),
+        (dict(times=[0.1, 0.3]), "times", 0.3, "must lie in [0, T = 0.25] s (point 0)"),
+        (dict(samples=True), "samples", True, "must be an integer"),
+        (dict(samples=5.0), "samples", 5.0, "must be an integer"),
+        (dict(samples=1), "samples", 1, f"must lie in [{MIN_SAMPLES}, {MAX_SAMPLES}]"),
+        (dict(samples=MAX_SAMPLES + 1), "samples", MAX_SAMPLES + 1, "must lie in [2, 10001]"),
+    ]
+    for kwargs, field, value, reason in cases:
+        kwargs = {"samples": None, "times": None, **kwargs}
+        with pytest.raises(ParameterError) as err:
+            sample_times(nodes, T, kwargs["samples"], kwargs["times"])
+        got = err.value
+        assert (got.field, got.reason) == (field, reason), kwargs
+        assert np.array_equal(got.value, value), kwargs
+    with pytest.raises(ParameterError) as err:
+        sample_times(nodes, T, None, [0.1, float("inf")])
+    assert err.value.field == "times"
+
+
+def test_sample_times_are_normalised_per_point_and_clipped_within_round_off():
+    nodes, T = np.linspace(0.0, 1.0, 5), np.array([0.25, 0.5])
+    s = sample_times(nodes, T, None, [0.0, 0.125, 0.25])
+    np.testing.assert_array_equal(s, [[0.0, 0.5, 1.0], [0.0, 0.25, 0.5]])
+    one = sample_times(nodes, T, None, [0.2])  # a single time is a list of one
+    np.testing.assert_array_equal(one, [[0.8], [0.4]])
+    tol = TIME_TOLERANCE
+    inside = sample_times(nodes, T[:1], None, [-0.5 * tol * 0.25, 0.25 * (1 + 0.5 * tol)])
+    np.testing.assert_array_equal(inside, [[0.0, 1.0]])  # round-off outside: clipped
+    for t in (-3 * tol * 0.25, 0.25 * (1 + 3 * tol)):
+        with pytest.raises(ParameterError):
+            sample_times(nodes, T[:1], None, [t])
+    assert sample_times(nodes, T, None, np.zeros(MAX_SAMPLES)).shape == (2, MAX_SAMPLES)
+
+
+def test_sample_counts_give_uniform_times_or_the_nodes():
+    uniform, T = np.linspace(0.0, 1.0, 5), np.array([0.25, 0.5])
+    assert sample_times(uniform, T, None, None) is None
+    assert sample_times(uniform, T, 5, None) is None  # the nodes themselves
+    np.testing.assert_array_equal(sample_times(uniform, T, 3, None), [[0, 0.5, 1]] * 2)
+    np.testing.assert_array_equal(sample_times(uniform, T, np.int64(2), None), [[0, 1]] * 2)
+    bent = np.array([0.0, 0.1, 0.5, 0.7, 1.0])  # five nodes, not uniform
+    np.testing.assert_array_equal(sample_times(bent, T, 5, None), [np.linspace(0, 1, 5)] * 2)
+    assert sample_times(uniform, T, MAX_SAMPLES, None).shape == (2, MAX_SAMPLES)
+
+
+# --- batches by cell --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def wide(lib):
+    """The committed library with a third l̇ node (entries repeated): 2 x 1 x 2 cells."""
+    take = np.array([0, 1, 0])
+
+    def grow(a):
+        return np.take(np.asarray(a), take, axis=2)
+
+    axes = list(lib.axes)
+    axes[2] = replace(axes[2], values=np.array([-2.5, -2.4, -2.3]))
+    assert lib.axes[2].values.tolist() == [-2.5, -2.4]
+    return replace(
+        lib,
+        axes=tuple(axes),
+        flat=grow(lib.flat),
+        psi=grow(lib.psi),
+        duration=grow(lib.duration),
+        records={k: grow(v) for k, v in lib.records.items()},
+        heldout=None,
+    )
+
+
+def _multilinear(lib, x):
+    """Σ over the cell's corners of the product of 1-D hat weights, per point, by hand."""
+    out = []
+    for p in x:
+        lower, frac = [], []
+        for a, v in zip(lib.axes, p, strict=True):
+            i = min(int(np.searchsorted(a.values, v, side="right")) - 1, a.values.size - 2)
+            lower.append(i)
+            frac.append((v - a.values[i]) / (a.values[i + 1] - a.values[i]))
+        acc = 0.0
+        for corner in np.ndindex(2, 2, 2):
+            w = np.prod([f if c else 1 - f for c, f in zip(corner, frac, strict=True)])
+            acc = acc + w * lib.flat[tuple(i + c for i, c in zip(lower, corner, strict=True))]
+        out.append(acc)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("cells", ["all", "upper l̇ cells only"])
+@pytest.mark.parametrize("size", [5, GROUP_MIN_POINTS + 8])
+def test_a_batch_interpolates_every_point_in_its_own_cell(wide, cells, size):
+    look = StanceLookup(wide)
+    rng = np.random.default_rng(size)
+    lo = np.array([a.values[0] for a in wide.axes])
+    hi = np.array([a.values[-1] for a in wide.axes])
+    x = lo + (hi - lo) * rng.uniform(0.02, 0.98, (size, 3))
+    if cells != "all":
+        x[:, 2] = rng.uniform(-2.39, -2.31, size)  # the cells whose entry index is odd
+        x[1:, 0] = np.maximum(x[1:, 0], 0.093)
+    else:
+        low = x[:, 0] < 0.09
+        x[low, 2] = rng.uniform(-2.39, -2.31, low.sum())  # none in the first cell...
+    x[0] = [0.075, 0.4, -2.45 if cells == "all" else -2.35]  # ...but this one
+    # First a batch whose every row is written (its lowest cell is the grid's first), so
+    # that a row the next call leaves unwritten shows this batch's value, not stale memory
+    # that happens to hold the right one.
+    decoy = x.copy()
+    decoy[0] = [0.08, 0.43, -2.47]
+    look.interpolate(decoy)
+    got = look.interpolate(x)
+    counts = np.unique(got.cell, axis=0, return_counts=True)[1]
+    assert counts[0] == 1
+    if size > GROUP_MIN_POINTS:  # interpolated cell by cell
+        assert len(counts) == (4 if cells == "all" else 2)
+    np.testing.assert_allclose(got.flat, _multilinear(wide, x), rtol=1e-13, atol=1e-13)
+
+
+# --- a margin met exactly -----------------------------------------------------------------------
+
+
+def test_a_margin_of_exactly_zero_passes(lib, look, middle):
+    peak = float(np.max(np.abs(look.answer(middle[None]).channels["tau"][0, 1:-1])))
+    edge = StanceLookup(replace(lib, params=replace(lib.params, tau_max=peak)))
+    a = edge.answer(middle[None])
+    assert a.margins["hip_torque"][0] == 0.0 and a.passed[0]
+    below = StanceLookup(replace(lib, params=replace(lib.params, tau_max=np.nextafter(peak, 0))))
+    assert not below.answer(middle[None]).passed[0]
