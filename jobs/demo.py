@@ -169,6 +169,9 @@ def comparison_table(columns: dict[str, list]) -> tuple[str, dict]:
 
 
 def _ratio(a: float, b: float) -> float:
+    """a / b, inf for b = 0; NaN (not measured, so no PASS) if either is NaN."""
+    if math.isnan(a) or math.isnan(b):
+        return math.nan
     return math.inf if b == 0 else a / b
 
 

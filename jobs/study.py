@@ -699,14 +699,17 @@ def plot_study(out: Path, groups: Sequence[dict], results) -> list[Path]:
     for ax, key, title in zip(
         axes, ("tau_jumps_td", "tau_jumps_lo"), ("touchdown", "liftoff"), strict=True
     ):
-        data = [
-            np.abs([v for s, r in results if s.controller == c for v in r.extras[key]])
+        jumps = {
+            c: np.abs([v for s, r in results if s.controller == c for v in r.extras[key]])
             for c in controllers
-        ]
-        data = [np.maximum(d, 1e-12) for d in data]
-        ax.boxplot(data, whis=(0, 100))
-        ax.set_xticks(range(1, len(controllers) + 1), controllers)
-        ax.set_yscale("log")
+        }
+        shown = [c for c in controllers if jumps[c].size]  # a log axis needs data
+        if shown:
+            ax.boxplot([np.maximum(jumps[c], 1e-12) for c in shown], whis=(0, 100))
+            ax.set_xticks(range(1, len(shown) + 1), shown)
+            ax.set_yscale("log")
+        else:
+            ax.text(0.5, 0.5, "no phase change in any run", ha="center", transform=ax.transAxes)
         ax.set_title(f"|Δτ| at {title} (every phase change)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("hip-torque jump |Δτ| (N·m)")
@@ -840,7 +843,8 @@ def _parser() -> OneLineParser:
 
 
 def plan_runs(args, url: str | None) -> list[RunSpec]:
-    """Every run of the study, the library controller's first (they share the service)."""
+    """Every run of the study: per controller in ``--controllers`` order, the noise levels
+    then the mismatches."""
     seeds = range(args.seed_start, args.seed_start + args.seeds)
     n_mm = (
         0

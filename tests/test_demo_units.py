@@ -567,12 +567,6 @@ def test_an_unmeasured_ratio_fails(lib_tau):
     assert math.isnan(out[TAU]["measured"]) and out[TAU]["passed"] is False
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="_ratio returns inf whenever the denominator is 0, also for a NaN numerator: a PD "
-    "run with no measured liftoff jump against a library jump of exactly 0 reports PASS "
-    "(measured inf), though criteria() promises PASS only if measured so",
-)
 def test_an_unmeasured_reference_does_not_pass_against_a_zero_library_value():
     out = _by_name(demo.criteria([_lib(1.0, 0, tau=0.0), _ref("pd", 1.0, 0, tau=NAN)]))
     assert out[TAU]["passed"] is False

@@ -24,8 +24,8 @@ What is checked against what:
   loopback port, the controllers built from the committed tiny library (and from a copy
   whose gait, convention and solver differ from every default).
 
-Two tests are strict xfails that show bugs: plan_runs does not put the library controller's
-runs first as its docstring says, and plot_study raises when no run has a torque jump.
+Two tests began as strict xfails: plan_runs' docstring promised the library controller's
+runs first (the docstring was wrong), and plot_study raised when no run had a torque jump.
 """
 
 from __future__ import annotations
@@ -894,13 +894,6 @@ def test_the_noise_figure_draws_each_wilson_interval(tmp_path):
     assert lib == [pytest.approx(row(0.9), abs=2), pytest.approx(row(0.1), abs=2)]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="with no torque jump in any run, torque_jumps.png's log axis has no positive data "
-    "and plot_study raises ValueError (phase_change_time.png guards this case; main does not "
-    "catch it, so hopper-study ends in a traceback after writing runs.csv and study.json)",
-)
 def test_plot_study_of_runs_with_no_torque_jump(tmp_path):
     rows = [run_row("pd", "noise 8", noise_level=8.0, hops=0, failure="slip")]
     extras = {"tau_jumps_td": [], "tau_jumps_lo": [], "times_td": [1e-5], "times_lo": []}
@@ -1197,15 +1190,11 @@ def test_plan_runs_of_the_defaults():
     assert all(s.deadline == 0.01 and s.bvp_cost == "paper" for s in specs)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="plan_runs' docstring says the library controller's runs come first (they share "
-    "the service), but it plans them in --controllers order: last by default",
-)
-def test_plan_runs_puts_the_library_controller_first():
-    specs = study.plan_runs(parse(), "http://127.0.0.1:1")
-    n_lib = sum(s.controller == "library" for s in specs)
-    assert all(s.controller == "library" for s in specs[:n_lib])
+def test_plan_runs_follows_the_controllers_order():
+    specs = study.plan_runs(parse("--controllers", "pd,library"), "http://127.0.0.1:1")
+    n_pd = sum(s.controller == "pd" for s in specs)
+    assert n_pd and all(s.controller == "pd" for s in specs[:n_pd])
+    assert all(s.controller == "library" for s in specs[n_pd:])
 
 
 def test_check_accepts_good_options(tmp_path):
