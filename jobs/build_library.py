@@ -305,7 +305,10 @@ def _validate(args) -> int:
         option = "--" + exc.field.replace("_", "-")
         raise OptionError(f"`{option}` {exc.reason}, but got {exc.value!r}.") from exc
     if rep.readable and args.check_heldout:
-        rep.summary["fresh_check"] = _fresh_check(args.path, args.check_heldout, args.seed)
+        try:
+            rep.summary["fresh_check"] = _fresh_check(args.path, args.check_heldout, args.seed)
+        except LibraryError as exc:  # validated, but not a library to look up (incomplete)
+            rep.summary["fresh_check"] = f"not run: {type(exc).__name__}"
     if args.json:
         print(
             json.dumps(

@@ -97,13 +97,19 @@ def check_scheduler_address(address: object) -> str:
     )
     if not isinstance(address, str) or not address or any(c.isspace() for c in address):
         raise OptionError(f"`--scheduler` must be {expected}, but got {address!r}.")
-    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    refused = OptionError(f"`--scheduler` must be {expected}, but got {address!r}.")
+    try:  # urlsplit itself refuses an unclosed bracket or a name in brackets
+        parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    except ValueError:
+        raise refused from None
     try:
         port = parts.port
     except ValueError:  # not a number, or out of range
         port = None
     host = parts.hostname or ""
     bracketed = parts.netloc.startswith("[")
+    if bracketed and not parts.netloc.partition("]")[2].startswith(":"):
+        raise refused  # urlsplit drops what stands between `]` and the port
     host_ok = bool(_IPV6.fullmatch(host) if bracketed else _HOST.fullmatch(host))
     if (
         parts.scheme not in DASK_SCHEMES
@@ -115,5 +121,5 @@ def check_scheduler_address(address: object) -> str:
         or parts.query
         or parts.fragment
     ):
-        raise OptionError(f"`--scheduler` must be {expected}, but got {address!r}.")
+        raise refused
     return address

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -263,10 +264,12 @@ class ShardStore:
         try:
             with np.load(p, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError):
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # truncated or damaged
             return None
-        if bytes(data.pop("_spec")).decode() != self.spec.layout_sha256 or not np.array_equal(
-            data.pop("_ids"), task.ids
+        if "_spec" not in data or "_ids" not in data:  # not a shard of this job
+            return None
+        if bytes(data.pop("_spec")).decode(errors="replace") != self.spec.layout_sha256 or (
+            not np.array_equal(data.pop("_ids"), task.ids)
         ):
             return None
         return data

@@ -185,8 +185,9 @@ def comparison_table(runs: dict) -> str:
                 v = v.get(key) if isinstance(v, dict) else None
             if v is None:
                 cells.append(f"{'-':>12}")
-            else:  # a count is NaN for a record without the arrays
-                cells.append(f"{v:>12{'.3g' if isinstance(v, float) else fmt}}")
+            else:  # a count ("d") is NaN for a record without the arrays
+                spec = ".3g" if isinstance(v, float) and fmt == "d" else fmt
+                cells.append(f"{v:>12{spec}}")
         lines.append(f"{label:<{width}}" + "".join(cells))
     return "\n".join(lines)
 

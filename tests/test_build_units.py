@@ -386,11 +386,6 @@ def test_a_shard_file_that_is_not_npz_is_absent(tiny, tmp_path):
     assert store.load(task)["status"].tolist() == [0, 0, 0]  # the same file, no pickle
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="real bug: ShardStore.load lets zipfile.BadZipFile through for a truncated "
-    "shard file instead of treating it as absent",
-)
 def test_a_truncated_shard_file_is_absent(tiny, tmp_path):
     store = ShardStore(tmp_path, tiny)
     task = plan_grid(tiny)[0]
@@ -400,11 +395,6 @@ def test_a_truncated_shard_file_is_absent(tiny, tmp_path):
     assert store.load(task) is None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="real bug: ShardStore.load lets zipfile.BadZipFile (bad CRC) through for a shard "
-    "file with a damaged byte instead of treating it as absent",
-)
 def test_a_damaged_shard_file_is_absent(tiny, tmp_path):
     store = ShardStore(tmp_path, tiny)
     task = plan_grid(tiny)[0]
@@ -415,11 +405,6 @@ def test_a_damaged_shard_file_is_absent(tiny, tmp_path):
     assert store.load(task) is None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="real bug: ShardStore.load raises KeyError('_spec') for a foreign .npz file "
-    "(no _spec/_ids members) instead of treating it as absent",
-)
 def test_a_foreign_npz_file_is_absent(tiny, tmp_path):
     store = ShardStore(tmp_path, tiny)
     task = plan_grid(tiny)[0]
@@ -1002,9 +987,8 @@ def test_scheduler_addresses_that_are_refused(address):
 
 
 # Malformed brackets: urlsplit raises its own ValueError (Python >= 3.11.4 also checks
-# that a bracketed host is an IP address), which check_scheduler_address lets through,
-# so the CLI prints a traceback and exits 1 instead of a one-line usage error (exit 3);
-# and text after the closing bracket is silently dropped by urlsplit and accepted.
+# that a bracketed host is an IP address), and drops text after the closing bracket; both
+# were let through (a traceback and exit 1, or accepted) before they became usage errors.
 MALFORMED_BRACKETS = [
     "tcp://[::1:8786",
     "tcp://[host]:8786",
@@ -1013,11 +997,6 @@ MALFORMED_BRACKETS = [
 ]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="real bug: check_scheduler_address lets urlsplit's ValueError through for a "
-    "malformed bracketed host, and accepts text between `]` and the port",
-)
 @pytest.mark.parametrize("address", MALFORMED_BRACKETS)
 def test_scheduler_addresses_with_malformed_brackets_are_refused(address):
     with pytest.raises(OptionError, match="`--scheduler` must be"):

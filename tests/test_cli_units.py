@@ -21,10 +21,9 @@ What is checked against what:
   committed files): the printed report's numbers, resume, ``--force``, ``--restart``,
   ``--keep-parts``, the work-directory rules and the nothing-converged path.
 
-Two strict xfails show bugs found here (not fixed): the table prints the in-phase jerk
-rows at 3 significant digits although TABLE_ROWS asks for 4, and ``validate
---check-heldout`` on an incomplete library exits 4 without its report (1 without the
-option).
+Two tests began as strict xfails: the table printed the in-phase jerk rows at 3
+significant digits although TABLE_ROWS asks for 4, and ``validate --check-heldout`` on an
+incomplete library exited 4 without its report (1 without the option).
 
 Not covered: the progress bar (only on a TTY), ``--scheduler`` with a live Dask
 cluster, exit 5 (needs a missing extra), exit 130 (needs an interrupt) and
@@ -343,12 +342,6 @@ def test_comparison_table_layout_and_formats():
     assert cells["max |ψ| (rad)"] == ("           -", "           -")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="comparison_table formats every float with '.3g', so the '.4g' of the in-phase "
-    "jerk rows in TABLE_ROWS never applies to a float (only the NaN counts of 'd' rows "
-    "need that fallback)",
-)
 def test_comparison_table_prints_the_in_phase_jerk_to_4_digits():
     run = {"jerk": {"all": {"peak": 123.456789, "rms": 0.000123456}}}
     rows = {
@@ -439,10 +432,8 @@ def test_sim_table_is_the_metrics(both_run):
         for name in ("pd", "bvp"):
             v = _dig(m["runs"][name], path)
             assert v is not None, (name, path)
-            if fmt == ".4g" and isinstance(v, float):  # see the xfail test above
-                cells.append(pytest.approx(v, rel=5e-3))
-            else:
-                cells.append(format(v, f">{CELL}{'.3g' if isinstance(v, float) else fmt}"))
+            spec = ".3g" if isinstance(v, float) and fmt == "d" else fmt
+            cells.append(format(v, f">{CELL}{spec}"))
         assert line[:LABEL_WIDTH] == f"{label:<{LABEL_WIDTH}}"
         got = [line[LABEL_WIDTH + i * CELL : LABEL_WIDTH + (i + 1) * CELL] for i in range(2)]
         assert len(line) == LABEL_WIDTH + 2 * CELL
@@ -803,12 +794,6 @@ def test_validate_incomplete_library_exits_1(incomplete):
     assert err.startswith("PROBLEM: IncompleteLibraryError") and std.endswith(": 1 problem(s)\n")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="_validate runs the fresh check whenever rep.readable, which validate_library also "
-    "reports for a file read_library refuses (incomplete, other schema): the check's "
-    "read_library then raises, the CLI exits 4 and the report is lost (1 without the option)",
-)
 def test_validate_incomplete_library_with_check_heldout_still_exits_1(incomplete):
     status, std, err = _lib("validate", str(incomplete), "--check-heldout", "2")
     assert status == lib_cli.EXIT_INVALID
