@@ -54,9 +54,10 @@ def test_the_box_has_a_relative_slack_of_round_off(lib, look, end):
         out = 1.0 if end == -1 else -1.0
         slack = GRID_EDGE_TOLERANCE * max(abs(axis.values[0]), abs(axis.values[-1]))
         x = np.array([a.values[1] for a in lib.axes], dtype=float)
-        x[j] = edge + out * 0.5 * slack
-        cell, frac = look.locate(x[None])
-        assert frac[0, j] == (1.0 if end == -1 else 0.0)
+        for inside in (0.5 * slack, slack):  # the box's own edge included
+            x[j] = edge + out * inside
+            cell, frac = look.locate(x[None])
+            assert frac[0, j] == (1.0 if end == -1 else 0.0)
         x[j] = edge + out * 3 * slack
         with pytest.raises(tl.OutsideGridError) as err:
             look.locate(x[None])
@@ -416,3 +417,115 @@ def test_a_margin_of_exactly_zero_passes(lib, look, middle):
     assert a.margins["hip_torque"][0] == 0.0 and a.passed[0]
     below = StanceLookup(replace(lib, params=replace(lib.params, tau_max=np.nextafter(peak, 0))))
     assert not below.answer(middle[None]).passed[0]
+
+
+# --- refusals of a cell -------------------------------------------------------------------------
+
+
+def _with_records(lib, **changes):
+    records = {k: v.copy() for k, v in lib.records.items()}
+    for name, (index, value) in changes.items():
+        records[name][index] = value
+    return replace(lib, records=records)
+
+
+def test_a_failed_corner_refuses_its_cell_in_words(lib, middle):
+    look = StanceLookup(_with_records(lib, status=((1, 1, 1), 1)))  # a corner of cell 0
+    with pytest.raises(tl.UnconvergedCellError) as err:
+        look.answer(np.stack([middle, middle]))
+    point = dict(zip(look.names, middle.tolist(), strict=True))
+    assert str(err.value) == (
+        f"the grid cell (0, 0, 0) holding the point {point} has a corner whose solve did "
+        "not converge; the library cannot answer there."
+    )
+    assert (err.value.cell, err.value.index) == ((0, 0, 0), 0)
+
+
+def test_an_infeasible_corner_names_only_the_margins_it_misses(lib, middle):
+    corner = (0, 1, 0)
+    look = StanceLookup(
+        _with_records(
+            lib,
+            feasible=(corner, 0),
+            margin_hip_torque=(corner, -0.5),
+            margin_friction=(corner, 0.0),  # met exactly: not missed
+            margin_leg_force=(corner, 0.3),
+        ),
+        require_feasible=True,
+    )
+    assert not look.cell_feasible[0, 0, 0]
+    with pytest.raises(tl.InfeasibleCellError) as err:
+        look.answer(middle[None])
+    assert err.value.margins == {"hip_torque": -0.5} and err.value.cell == (0, 0, 0)
+    assert str(err.value).endswith(
+        "has an infeasible corner (smallest margins {'hip_torque': -0.5}); require_feasible is set."
+    )
+    assert look.answer(middle[None], require_feasible=False).feasible.tolist() == [False]
+
+
+# --- the body rate at touchdown -------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rate_axis(lib):
+    """A ψ̇0 axis (0, 0.4 rad/s): without attitude targets the stance does not depend on it."""
+
+    def grow(a):
+        return np.repeat(np.asarray(a)[..., None], 2, axis=3) if np.ndim(a) == 3 else a
+
+    axes = (
+        *lib.axes,
+        replace(lib.axes[0], name="dpsi0", values=np.array([0.0, 0.4]), units="rad/s"),
+    )
+    return replace(
+        lib,
+        axes=axes,
+        flat=np.repeat(lib.flat[:, :, :, None], 2, axis=3),
+        psi=np.repeat(lib.psi[:, :, :, None], 2, axis=3),
+        duration=np.repeat(lib.duration[..., None], 2, axis=3),
+        records={k: grow(v) for k, v in lib.records.items()},
+        constants={k: v for k, v in lib.constants.items() if k != "dpsi0"},
+        heldout=None,
+    )
+
+
+def test_a_rate_axis_gives_the_rate_in_the_point(rate_axis, middle):
+    look = StanceLookup(rate_axis)
+    assert look.names[-1] == "dpsi0"
+    x = np.array([[*middle, 0.3]])
+    a = look.answer(x)
+    assert a.channels["dpsi"][0, 0] == pytest.approx(0.3, abs=1e-12)
+    assert look.answer(x, dpsi0=0.3).channels["dpsi"][0, 0] == a.channels["dpsi"][0, 0]
+    with pytest.raises(ParameterError) as err:
+        look.answer(x, dpsi0=0.25)
+    assert (err.value.field, err.value.value) == ("dpsi0", 0.25)
+    assert err.value.reason == "is an axis of this library; give it in the point"
+
+
+def test_a_rate_constant_is_the_default_rate(lib, middle):
+    look = StanceLookup(replace(lib, constants={**lib.constants, "dpsi0": 0.2}))
+    assert look.answer(middle[None]).channels["dpsi"][0, 0] == pytest.approx(0.2, abs=1e-12)
+    given = look.answer(middle[None], dpsi0=np.array([-0.1])).channels["dpsi"][0, 0]
+    assert given == pytest.approx(-0.1, abs=1e-12)  # no attitude targets: any rate is valid
+    with_targets = StanceLookup(
+        replace(
+            lib,
+            constants={**lib.constants, "dpsi0": 0.2},
+            grid_spec={**lib.grid_spec, "problem": {"attitude": True}},
+        )
+    )
+    with pytest.raises(ParameterError) as err:
+        with_targets.answer(middle[None], dpsi0=0.0)
+    assert (err.value.field, err.value.value) == ("dpsi0", 0.0)
+    assert err.value.reason == "must equal the library's constant 0.2"
+
+
+def test_per_point_options_broadcast_or_are_refused_with_their_shape(look, middle):
+    x = np.stack([middle, middle])
+    a = look.answer(x, psi0=np.array([0.1, -0.2]), liftoff_shift=[0.0, 0.01])
+    np.testing.assert_allclose(a.channels["psi"][:, 0], [0.1, -0.2], rtol=0, atol=1e-15)
+    for name in ("psi0", "liftoff_shift", "dpsi0"):
+        with pytest.raises(ParameterError) as err:
+            look.answer(x, **{name: [0.1, 0.2, 0.3]})
+        assert (err.value.field, err.value.value) == (name, (3,)), name
+        assert err.value.reason == "must be a scalar or have shape (2,)"

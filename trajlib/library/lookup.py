@@ -150,7 +150,6 @@ class StanceLookup:
         self._attitude = bool(library.grid_spec.get("problem", {}).get("attitude", False))
         self._constants = {k: float(v) for k, v in library.constants.items()}
         self.s = np.asarray(library.s, dtype=float)
-        self._h = np.diff(self.s)
         self._basis = correction_basis(self.s).reshape(6, 4 * self.s.size)
         # One row per entry: [T | flat (2*4*N) | psi (3*N) | d3psi/ds3 (N) | the entry's own
         # boundary vectors in s-units, (start, end) x (value, d/ds, d2/ds2) x (l, gamma)],
@@ -343,7 +342,7 @@ class StanceLookup:
         both = np.stack([start, end]).reshape(2, 3, 2, -1)  # end × order × output × m
         # d^k/ds^k = T^k d^k/dt^k; not in place: `both` has one column where no boundary
         # input varies by point (a library whose axes are only T, ψ targets or ψ̇0)
-        both = both * T ** _ORDERS
+        both = both * T**_ORDERS
         return both.transpose(3, 0, 1, 2)
 
     def _dpsi0(self, x: np.ndarray, dpsi0) -> np.ndarray:
@@ -358,7 +357,7 @@ class StanceLookup:
         stored = self._constants.get("dpsi0", 0.0)
         if dpsi0 is None:
             return np.full(m, stored)
-        value = np.broadcast_to(real_array("dpsi0", dpsi0), (m,)).astype(float)
+        value = self._per_point("dpsi0", dpsi0, m)
         if self._attitude and np.any(value != stored):
             # With attitude targets the solution depends on ψ̇0; only the stored one is valid.
             raise ParameterError("dpsi0", dpsi0, f"must equal the library's constant {stored}")
