@@ -180,7 +180,8 @@ def test_wilson_z_is_the_two_sided_95_percent_normal_quantile():
     from scipy.stats import norm
 
     assert study.WILSON_Z == pytest.approx(norm.ppf(0.975), rel=1e-15)
-    assert study.wilson.__defaults__ == (study.WILSON_Z,)
+    assert study.wilson(3, 10) == study.wilson(3, 10, study.WILSON_Z)  # the default z
+    assert study.wilson(3, 10) != study.wilson(3, 10, 1.0)
 
 
 # --- Wilson -----------------------------------------------------------------------------
@@ -582,11 +583,9 @@ def test_stop_service_kills_a_process_that_ignores_sigterm():
 
 
 def test_the_service_errors_and_the_stop_timeout_default():
-    import inspect
-
+    # (the defaults themselves are not read by introspection: mutmut wraps every function)
     assert issubclass(study.ServiceStartError, RuntimeError)
-    assert inspect.signature(study.stop_service).parameters["timeout"].default == 15.0
-    assert inspect.signature(study.serve).parameters["ready_timeout"].default == 30.0
+    assert (study.STOP_TIMEOUT, study.READY_TIMEOUT) == (15.0, 30.0)
 
 
 # --- spreads and aggregation ------------------------------------------------------------
