@@ -529,3 +529,45 @@ def test_per_point_options_broadcast_or_are_refused_with_their_shape(look, middl
             look.answer(x, **{name: [0.1, 0.2, 0.3]})
         assert (err.value.field, err.value.value) == (name, (3,)), name
         assert err.value.reason == "must be a scalar or have shape (2,)"
+
+
+def test_require_feasible_refuses_an_answer_that_misses_a_margin_on_its_samples(lib, middle):
+    """The cell's corners are feasible; the served samples of the second point are not."""
+    other = middle.copy()
+    other[0] = lib.axes[0].values[0] + 0.1 * (lib.axes[0].values[1] - lib.axes[0].values[0])
+    x = np.stack([middle, other])
+    served = StanceLookup(lib).answer(x)
+    peaks = np.max(np.abs(served.channels["tau"][:, 1:-1]), axis=1)
+    force = np.max(np.abs(served.channels["F"][:, 1:-1]), axis=1)
+    assert peaks[1] > peaks[0]
+    tau_max = 0.5 * (peaks[0] + peaks[1])  # the first point keeps it, the second does not
+    params = replace(lib.params, tau_max=tau_max, F_max=max(force[1], force[0]))
+    look = StanceLookup(replace(lib, params=params), require_feasible=True)
+    assert look.cell_feasible[0, 0, 0]  # the corners' records say feasible
+    assert force[1] > force[0]  # so the second point meets F_max exactly: not missed
+    with pytest.raises(tl.InfeasibleCellError) as err:
+        look.answer(x)
+    missed = float(tau_max - peaks[1])
+    assert (err.value.index, err.value.cell, err.value.margins) == (
+        1,
+        (0, 0, 0),
+        {"hip_torque": pytest.approx(missed, rel=1e-12)},
+    )
+    point = dict(zip(look.names, other.tolist(), strict=True))
+    assert str(err.value) == (
+        f"the answer at the point {point} misses a margin on its samples "
+        f"({err.value.margins}); require_feasible is set."
+    )
+    assert look.answer(middle[None]).passed.tolist() == [True]
+
+
+def test_online_solve_takes_the_answer_options(look, middle):
+    a = look.solve(middle, samples=5, channels=("F",), psi0=0.3)
+    assert a.t.shape == (1, 5) and list(a.channels) == ["F"]
+    assert a.psi_nodes.shape[0] == 1 and a.psi0.tolist() == [0.3]
+
+
+def test_sample_times_on_the_tolerance_itself_are_accepted():
+    nodes, T = np.linspace(0.0, 1.0, 5), np.array([1.0])
+    s = sample_times(nodes, T, None, [-TIME_TOLERANCE, 1 + TIME_TOLERANCE])
+    np.testing.assert_array_equal(s, [[0.0, 1.0]])
