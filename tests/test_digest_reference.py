@@ -118,3 +118,32 @@ def test_attrs_digest_sees_every_attribute_but_the_manifest_and_the_flag(tmp_pat
         f["g"].attrs["x"] = np.array([2.5, -1.0], dtype=">f8")  # the same values, big-endian
         assert f["g"].attrs["x"].dtype.str == ">f8"
         assert _attrs_digest(f) == base
+
+
+def _wider(a: np.ndarray) -> np.ndarray:
+    """The same values in a wider dtype (long double, int64, or longer strings)."""
+    kind = a.dtype.kind
+    if kind == "f":
+        return a.astype(np.longdouble)
+    if kind in "iu":
+        return a.astype(np.int64)
+    return a.astype(f"S{a.dtype.itemsize + 8}")
+
+
+def test_digests_name_the_stored_dtype_whatever_the_arrays_are_held_in():
+    """A library built in memory digests as the file it becomes: each dataset is cast to its
+    stored dtype first (the writer's manifest and the reader's check agree)."""
+    from dataclasses import replace
+
+    lib = read_library(COMMITTED[-1])
+    base = data_digests(lib, reproducible_only=False)
+    top = {"s": lib.s, "flat": lib.flat, "psi": lib.psi, "duration": lib.duration}
+    for name, arr in top.items():
+        assert data_digests(replace(lib, **{name: _wider(arr)}), reproducible_only=False) == base
+    for name, arr in lib.records.items():
+        records = {**lib.records, name: _wider(arr)}
+        assert data_digests(replace(lib, records=records), reproducible_only=False) == base, name
+    h = lib.heldout
+    for name in ("points", "kind", "cell", "status", "solve_time", "error", "cell_error"):
+        held = replace(h, **{name: _wider(getattr(h, name))})
+        assert data_digests(replace(lib, heldout=held), reproducible_only=False) == base, name
