@@ -91,11 +91,14 @@ def _attrs_file(path, **root):
 
 
 def test_attrs_digest_written_out(tmp_path):
-    path = _attrs_file(tmp_path / "a.h5", name="lib", n=np.int32(3))
+    path = _attrs_file(tmp_path / "a.h5", name="lib", n=np.int32(3), tag=np.bytes_(b"v1"))
+    with h5py.File(path, "r") as f:
+        assert isinstance(f.attrs["tag"], bytes)  # a byte string comes back as bytes
     h = hashlib.sha256()
     for where, name, enc in [
         ("/", "n", b"<i4" + np.int32(3).tobytes()),
         ("/", "name", b"s:lib"),
+        ("/", "tag", b"s:v1"),
         ("/g", "x", b"<f8" + np.array([2.5, -1.0]).tobytes()),
         ("/g/d", "units", b"s:m"),
     ]:

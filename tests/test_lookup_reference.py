@@ -571,3 +571,60 @@ def test_sample_times_on_the_tolerance_itself_are_accepted():
     nodes, T = np.linspace(0.0, 1.0, 5), np.array([1.0])
     s = sample_times(nodes, T, None, [-TIME_TOLERANCE, 1 + TIME_TOLERANCE])
     np.testing.assert_array_equal(s, [[0.0, 1.0]])
+
+
+def test_points_refused_by_name_or_shape(look):
+    names = look.names
+    for bad in ({"gamma": 0.09, "dx": 0.4}, {"gamma": 0.09, "dx": 0.4, "dl": -2.45, "T": 0.2}):
+        with pytest.raises(ParameterError) as err:
+            look.as_points(bad)
+        assert (err.value.field, err.value.value) == ("point", bad)
+        assert err.value.reason == f"must name exactly the axes {names}"
+    with pytest.raises(ParameterError) as err:
+        look.as_points({"gamma": 0.09, "dx": float("nan"), "dl": -2.45})
+    assert err.value.field == "dx"
+    with pytest.raises(ParameterError) as err:
+        look.as_points([[0.09, float("inf"), -2.45]])
+    assert err.value.field == "points"
+    with pytest.raises(ParameterError) as err:
+        look.as_points(np.zeros((0, 3)))
+    assert (err.value.field, err.value.value) == ("points", (0, 3))
+    assert err.value.reason == "is expected to have shape (m, 3), m >= 1"
+    rows = [{"gamma": 0.09, "dx": 0.4, "dl": -2.45}, {"gamma": 0.1, "dx": 0.41, "dl": -2.44}]
+    np.testing.assert_array_equal(look.as_points(rows), [[0.09, 0.4, -2.45], [0.1, 0.41, -2.44]])
+    cols = look.as_points({"gamma": [0.09, 0.1], "dx": 0.4, "dl": [-2.45, -2.44]})
+    np.testing.assert_array_equal(cols, [[0.09, 0.4, -2.45], [0.1, 0.4, -2.44]])
+    with pytest.raises(ParameterError) as err:
+        look.answer(np.array([[0.09, 0.4, -2.45]]), channels=["nope"])
+    assert (err.value.field, err.value.value) == ("channels", ["nope"])
+
+
+def test_the_refusal_of_a_point_outside_names_both_bounds(lib, look):
+    g = lib.axes[0].values
+    with pytest.raises(tl.OutsideGridError) as err:
+        look.answer([[0.2, 0.4, -2.45]])
+    assert (
+        str(err.value)
+        == f"`gamma` = 0.2 lies outside the library's grid [{float(g[0])!r}, {float(g[-1])!r}]."
+    )
+
+
+def test_a_non_uniform_axis_locates_edges_and_nodes_exactly(lib):
+    g = lib.axes[0].values
+    moved = np.array([g[0], g[1] + 1e-9, g[2]])
+    look = StanceLookup(_with_axis(lib, 0, moved))
+    slack = GRID_EDGE_TOLERANCE * max(abs(moved[0]), abs(moved[-1]))
+    dx, dl = lib.axes[1].values[0], lib.axes[2].values[0]
+    x = np.array(
+        [[moved[0] - 0.5 * slack, dx, dl], [moved[2] + 0.5 * slack, dx, dl], [moved[1], dx, dl]]
+    )
+    cell, frac = look.locate(x)
+    assert cell[:, 0].tolist() == [0, 1, 1]  # a point on an inner node: the cell above it
+    assert frac[:, 0].tolist() == [0.0, 1.0, 0.0]
+
+
+def test_a_rate_axis_refuses_a_non_finite_rate_by_name(rate_axis, middle):
+    look = StanceLookup(rate_axis)
+    with pytest.raises(ParameterError) as err:
+        look.answer(np.array([[*middle, 0.3]]), dpsi0=float("nan"))
+    assert err.value.field == "dpsi0"
