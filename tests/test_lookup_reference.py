@@ -595,8 +595,12 @@ def test_points_refused_by_name_or_shape(look):
     cols = look.as_points({"gamma": [0.09, 0.1], "dx": 0.4, "dl": [-2.45, -2.44]})
     np.testing.assert_array_equal(cols, [[0.09, 0.4, -2.45], [0.1, 0.4, -2.44]])
     with pytest.raises(ParameterError) as err:
+        look.as_points(np.zeros((1, 2)))  # a column short
+    assert (err.value.field, err.value.value) == ("points", (1, 2))
+    with pytest.raises(ParameterError) as err:
         look.answer(np.array([[0.09, 0.4, -2.45]]), channels=["nope"])
     assert (err.value.field, err.value.value) == ("channels", ["nope"])
+    assert err.value.reason.startswith("must be among ('l', 'dl',")
 
 
 def test_the_refusal_of_a_point_outside_names_both_bounds(lib, look):
