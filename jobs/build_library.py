@@ -97,16 +97,19 @@ class BuildReport:
     removed_parts: bool = False
 
 
-def _published_spec(out: Path) -> str | None:
-    """Spec SHA-256 of the complete, intact library at ``out``; ``None`` if there is none.
+def _published_spec(out: Path) -> tuple[str | None, tuple[str, ...]]:
+    """Spec SHA-256 and axis order of the complete, intact library at ``out``.
 
-    A missing, damaged or incomplete file is no library: a build replaces it.
+    ``(None, ())`` if there is none: a missing, damaged or incomplete file is no library,
+    and a build replaces it.
     """
     try:
         lib = read_library(out, verify=True)
     except (LibraryError, OSError):
-        return None
-    return spec_digest(lib.grid_spec) if isinstance(lib.grid_spec, dict) else None
+        return None, ()
+    if not isinstance(lib.grid_spec, dict):
+        return None, ()
+    return spec_digest(lib.grid_spec), tuple(lib.axis_names)
 
 
 def _remove_finished_parts(parts: Path, published: str) -> bool:
@@ -185,8 +188,10 @@ def build(
     tasks = grid_tasks + held_tasks
     n_grid = sum(t.ids.size for t in grid_tasks)
     n_held = sum(t.ids.size for t in held_tasks)
-    published = _published_spec(out) if out.exists() else None
-    if not force and not restart and published == spec.sha256:
+    published, published_axes = _published_spec(out) if out.exists() else (None, ())
+    # the same spec in another axis order is another layout: not up to date
+    same = published == spec.sha256 and published_axes == spec.axis_names
+    if not force and not restart and same:
         removed = not keep_parts and _remove_finished_parts(parts, published)
         elapsed = time.perf_counter() - t0
         return BuildReport(

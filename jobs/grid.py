@@ -197,8 +197,10 @@ class GridSpec:
     def sha256(self) -> str:
         """Hash of everything that determines the data (not the name or description).
 
-        The axis order is not part of it (``to_dict`` is hashed with sorted keys): two specs
-        that differ only in it describe the same library.
+        The axis order is not part of it (``to_dict`` is hashed with sorted keys), although
+        two specs that differ only in it lay the grid out otherwise and draw other random
+        held-out points: compare :attr:`layout_sha256` (shards) or the axis names too (the
+        up-to-date check) where that matters.
         """
         return spec_digest(self.to_dict())
 

@@ -405,6 +405,25 @@ def test_a_damaged_shard_file_is_absent(tiny, tmp_path):
     assert store.load(task) is None
 
 
+def test_a_shard_damaged_anywhere_is_absent(tiny, tmp_path):
+    """One byte flipped at a time through the zip headers and the members: never an error,
+    never other data (header flips raise NotImplementedError or zlib.error inside zipfile)."""
+    store = ShardStore(tmp_path, tiny)
+    task = plan_grid(tiny)[0]
+    store.save(task, _result(3, 0.2))
+    good = store.path(task).read_bytes()
+    reference = store.load(task)
+    for k in range(0, len(good), 7):
+        data = bytearray(good)
+        data[k] ^= 0xFF
+        store.path(task).write_bytes(bytes(data))
+        got = store.load(task)
+        if got is not None:
+            assert got.keys() == reference.keys(), k
+            for name in got:
+                np.testing.assert_array_equal(got[name], reference[name], err_msg=f"{k} {name}")
+
+
 def test_a_foreign_npz_file_is_absent(tiny, tmp_path):
     store = ShardStore(tmp_path, tiny)
     task = plan_grid(tiny)[0]

@@ -405,6 +405,11 @@ def test_a_work_directory_resumes_only_in_its_own_axis_order(tmp_path):
     assert resumed.solved == 8  # nothing taken from the shards of the other order
     fresh = read_library(build(other, tmp_path / "fresh.h5", workers=1).path)
     np.testing.assert_array_equal(read_library(out).duration, fresh.duration)
+    # a library in one order is up to date for that order only
+    assert build(other, out, workers=1).up_to_date
+    again = build(spec, out, workers=1)
+    assert not again.up_to_date and again.solved == 8
+    assert read_library(out).axis_names == spec.axis_names
 
 
 # --- item 6: a typo must not replace a good library ------------------------------------------

@@ -500,6 +500,10 @@ def test_a_rate_axis_gives_the_rate_in_the_point(rate_axis, middle):
         look.answer(x, dpsi0=0.25)
     assert (err.value.field, err.value.value) == ("dpsi0", 0.25)
     assert err.value.reason == "is an axis of this library; give it in the point"
+    for shape in ((3,), (1, 1)):  # another shape than the points': refused by name
+        with pytest.raises(ParameterError) as err:
+            look.answer(x, dpsi0=np.full(shape, 0.3))
+        assert (err.value.field, err.value.value) == ("dpsi0", shape), shape
 
 
 def test_a_rate_constant_is_the_default_rate(lib, middle):

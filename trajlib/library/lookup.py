@@ -349,7 +349,7 @@ class StanceLookup:
         m = x.shape[0]
         if "dpsi0" in self.names:
             value = x[:, self.names.index("dpsi0")]
-            if dpsi0 is not None and np.any(real_array("dpsi0", dpsi0) != value):
+            if dpsi0 is not None and np.any(self._per_point("dpsi0", dpsi0, m) != value):
                 raise ParameterError(
                     "dpsi0", dpsi0, "is an axis of this library; give it in the point"
                 )
