@@ -95,9 +95,9 @@ def check_scheduler_address(address: object) -> str:
         f"an address SCHEME://HOST:PORT or HOST:PORT (SCHEME one of {', '.join(DASK_SCHEMES)}; "
         f"PORT 1..{MAX_PORT})"
     )
-    if not isinstance(address, str) or not address or any(c.isspace() for c in address):
-        raise OptionError(f"`--scheduler` must be {expected}, but got {address!r}.")
     refused = OptionError(f"`--scheduler` must be {expected}, but got {address!r}.")
+    if not isinstance(address, str) or not address or any(c.isspace() for c in address):
+        raise refused
     try:  # urlsplit itself refuses an unclosed bracket or a name in brackets
         parts = urlsplit(address if "://" in address else f"tcp://{address}")
     except ValueError:

@@ -175,8 +175,11 @@ def _atomic_write(path: Path, write) -> None:
         raise OSError(exc.errno, exc.strerror, str(path)) from exc
 
 
-def work_dir_spec(directory: str | os.PathLike) -> str | None:
-    """SHA-256 of the grid spec whose shards a work directory holds; ``None`` if it has none.
+def _work_dir_record(directory: str | os.PathLike) -> tuple[str, list[str] | None] | None:
+    """The spec SHA-256 and axis order in a work directory's ``spec.json``, read once.
+
+    ``None`` if it has no ``spec.json``; the axis order is ``None`` if not recorded (a
+    directory written before it was).
 
     Raises
     ------
@@ -187,7 +190,8 @@ def work_dir_spec(directory: str | os.PathLike) -> str | None:
     if not spec_file.exists():
         return None
     try:
-        stored = json.loads(spec_file.read_text())["sha256"]
+        record = json.loads(spec_file.read_text())
+        stored = record["sha256"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise WorkDirError(
             f"{str(spec_file)!r} is unreadable ({type(exc).__name__}: {exc}); "
@@ -195,13 +199,20 @@ def work_dir_spec(directory: str | os.PathLike) -> str | None:
         ) from None
     if not isinstance(stored, str):
         raise WorkDirError(f"{str(spec_file)!r} names no spec; remove the work directory.")
-    return stored
+    axes = record.get("axes")
+    return stored, (axes if isinstance(axes, list) else None)
 
 
-def _stored_axes(spec_file: Path) -> list[str] | None:
-    """The axis order a work directory's shards were written in; ``None`` if not recorded."""
-    axes = json.loads(spec_file.read_text()).get("axes")  # readable: work_dir_spec read it
-    return axes if isinstance(axes, list) else None
+def work_dir_spec(directory: str | os.PathLike) -> str | None:
+    """SHA-256 of the grid spec whose shards a work directory holds; ``None`` if it has none.
+
+    Raises
+    ------
+    WorkDirError
+        If its ``spec.json`` cannot be read.
+    """
+    record = _work_dir_record(directory)
+    return None if record is None else record[0]
 
 
 class ShardStore:
@@ -225,14 +236,13 @@ class ShardStore:
         self.spec = spec
         self.dir.mkdir(parents=True, exist_ok=True)
         spec_file = self.dir / SPEC_FILE
-        stored = work_dir_spec(self.dir)
+        stored, axes = _work_dir_record(self.dir) or (None, None)
         if stored is not None and stored != spec.sha256:
             raise WorkDirError(
                 f"work directory {str(self.dir)!r} holds shards of another grid spec "
                 f"(sha256 {stored[:12]}, this one {spec.sha256[:12]}); "
                 "remove it or use --restart."
             )
-        axes = _stored_axes(spec_file) if stored is not None else None
         if axes is not None and axes != list(spec.axis_names):
             raise WorkDirError(
                 f"work directory {str(self.dir)!r} holds shards of this grid spec with its "
