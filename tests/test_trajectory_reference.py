@@ -274,6 +274,16 @@ def test_sampled_backend_refusals():
         "non-finite",
         "must be finite",
     )
+    # a non-finite body angle is named as such, not as `flat`
+    bad_psi = good_psi.copy()
+    bad_psi[2, 1] = np.nan
+    with pytest.raises(ParameterError) as info:
+        SampledBackend(NODES, good_flat, bad_psi)
+    assert (info.value.field, info.value.value, info.value.reason) == (
+        "psi",
+        "non-finite",
+        "must be finite",
+    )
     SampledBackend(NODES, good_flat, good_psi)  # the good ones pass
 
 

@@ -186,8 +186,10 @@ class SampledBackend:
             raise ParameterError("flat", flat.shape, f"is expected to have shape (2, 3, {n})")
         if psi.shape != (3, n):
             raise ParameterError("psi", psi.shape, f"is expected to have shape (3, {n})")
-        if not (np.all(np.isfinite(flat)) and np.all(np.isfinite(psi))):
+        if not np.all(np.isfinite(flat)):
             raise ParameterError("flat", "non-finite", "must be finite")
+        if not np.all(np.isfinite(psi)):
+            raise ParameterError("psi", "non-finite", "must be finite")
         self.nodes = nodes
         self._flat = _Hermite(nodes, flat.transpose(1, 0, 2))
         self._psi = _Hermite(nodes, psi[:, None, :])
