@@ -1039,3 +1039,52 @@ def test_public_names():
     assert all(hasattr(grid, n) for n in grid.__all__)
     assert grid.INPUTS is tl.STANCE_INPUTS
     assert issubclass(GridSpecError, ValueError) and issubclass(GridSpecError, tl.TrajlibError)
+
+
+# --- the survivors of the first mutation run of jobs.grid ---------------------------------
+
+
+@pytest.mark.parametrize("key", ["start", "stop", "count"])
+def test_values_with_any_one_range_key_is_refused(key):
+    raw = minimal_raw()
+    raw["axes"]["gamma"][key] = 3 if key == "count" else 0.1
+    assert refusal(raw) == "`axes.gamma` gives both `values` and a range."
+
+
+def test_a_spec_with_every_input_an_axis_needs_no_constants_table():
+    raw = {
+        "axes": {
+            "gamma": {"units": "rad", "values": [0.08, 0.1]},
+            "dx": {"units": "m/s", "values": [0.4, 0.5]},
+            "dl": {"units": "m/s", "values": [-2.45, -2.4]},
+        }
+    }
+    spec = parse_spec(raw)
+    assert [a.name for a in spec.axes] == ["gamma", "dx", "dl"]
+    assert len(spec.constants) == 0
+
+
+def test_constrained_with_attitude_is_refused_with_its_reason():
+    msg = refusal(minimal_raw(), "problem.constrained=true", "problem.attitude=true")
+    assert msg == (
+        "`problem.constrained = true` needs `problem.attitude = false`: the constrained "
+        "solve has no attitude targets."
+    )
+
+
+def test_an_integer_at_the_float_limit_is_taken_as_that_float():
+    """Only integers beyond the float range are refused as such; the limit itself converts
+    to the float ``sys.float_info.max`` (a positive mass, which the core takes)."""
+    import sys
+
+    top = int(sys.float_info.max)
+    assert tiny(f"params.m={top}").params.m == sys.float_info.max
+    beyond = refusal(minimal_raw(), f"params.m={top * 2}")
+    assert beyond.startswith("`params.m` is expected to be a finite number")
+
+
+def test_build_names_the_section_of_a_field_the_dataclass_does_not_know():
+    with pytest.raises(GridSpecError) as info:
+        grid._build(tl.HopperParams, {"bogus": 1.0}, "params")
+    msg = str(info.value)
+    assert msg.startswith("`params`: ") and "bogus" in msg

@@ -449,10 +449,7 @@ def test_time_is_normalised_and_clipped_within_rounding():
 
 def test_outside_time_message_names_the_first_bad_time():
     tr = Trajectory(Recorder(), T, P, "stance")
-    msg = (
-        f"`t` must lie in [0, 0.37] s, but got {np.float64(0.5)!r}; "
-        "pass extrapolate=True to evaluate outside."
-    )
+    msg = "`t` must lie in [0, 0.37] s, but got 0.5; pass extrapolate=True to evaluate outside."
     for call in (tr.flat, tr.evaluate, lambda t: tr("l", t)):
         with pytest.raises(ExtrapolationError, match=re.escape(msg)):
             call([0.1, 0.5, -0.6])

@@ -335,7 +335,7 @@ class Trajectory:
             bad = (t < -eps) | (t > self.duration + eps)
             if np.any(bad):
                 raise ExtrapolationError(
-                    f"`t` must lie in [0, {self.duration:.6g}] s, but got {t[bad][0]!r}; "
+                    f"`t` must lie in [0, {self.duration:.6g}] s, but got {float(t[bad][0])!r}; "
                     "pass extrapolate=True to evaluate outside."
                 )
             t = np.clip(t, 0.0, self.duration)
