@@ -42,6 +42,8 @@ import os
 import re
 import shutil
 import struct
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -1065,3 +1067,236 @@ def test_build_of_a_missing_spec_exits_3(tmp_path):
     status, std, err = _build(tmp_path / "none.toml", tmp_path / "x.h5")
     assert status == lib_cli.EXIT_SPEC and std == ""
     assert "no grid spec at" in _one_line(err, "hopper-library: ")
+
+
+# --- hopper-library: what the first mutation run of jobs.build_library left -------------
+
+
+class _Terminal(io.StringIO):
+    """A captured stderr that says it is a terminal, as an interactive shell's is."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def _help(argv, monkeypatch, capsys) -> str:
+    """The help text of ``hopper-library argv --help``, every run of whitespace one space."""
+    monkeypatch.setenv("COLUMNS", "250")  # no wrapping
+    with pytest.raises(SystemExit) as exc:
+        lib_cli.main([*argv, "--help"])
+    assert exc.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_library_help_describes_every_command_and_option(monkeypatch, capsys):
+    top = _help([], monkeypatch, capsys)
+    assert top.startswith("usage: hopper-library ")
+    assert "``hopper-library``: build a stance library from a grid spec, or validate one." in top
+    for line in (
+        "build build or resume a library",
+        "validate check a library file; non-zero exit on any problem",
+        "spec print the normalised grid spec as JSON",
+    ):
+        assert line in top
+    build = _help(["build"], monkeypatch, capsys)
+    for line in (
+        "spec TOML grid spec or preset name",
+        "--out OUT, -o OUT output HDF5 file",
+        "--set KEY=VALUE",
+        "--workers WORKERS, -j WORKERS local processes",
+        "--scheduler ADDRESS Dask distributed scheduler address",
+        "--no-progress no progress bar",
+        "--restart discard shards of an earlier run",
+        "--force rebuild even if up to date; publish even if no entry converged",
+        "--keep-parts keep the shard files",
+    ):
+        assert line in build, line
+    validate = _help(["validate"], monkeypatch, capsys)
+    for line in (
+        "--min-converged MIN_CONVERGED fraction, default 0.9",
+        "--max-residual MAX_RESIDUAL default: the solver tol",
+        "--json print the report as JSON",
+        "--check-heldout N also solve N fresh random points and compare them with the error "
+        "estimate",
+        "--seed SEED seed of the fresh points",
+    ):
+        assert line in validate, line
+    spec = _help(["spec"], monkeypatch, capsys)
+    assert "--set KEY=VALUE" in spec
+    assert spec.startswith("usage: hopper-library spec [-h] [--set KEY=VALUE] [spec]")
+
+
+def test_build_shows_its_progress_on_a_terminal_only(mini, tmp_path):
+    out = tmp_path / "lib.h5"
+    argv = ["build", str(mini), "--out", str(out), "-j", "1", "--keep-parts"]
+    err = _Terminal()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        assert lib_cli.main(argv) == 0
+    # tqdm's bar: description, count of entries out of grid + held-out points, unit
+    final = err.getvalue().replace("\r", "\n").strip().splitlines()[-1]
+    assert re.match(r"^stance solves: 100%\|.*\| 6/6 \[.*entry/s\]$", final), final
+    # a resumed build starts its bar at the points already solved
+    parts = out.with_name("lib.h5.parts")
+    shard = sorted(parts.glob("*.npz"))[0]
+    shard.unlink()
+    err = _Terminal()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        assert lib_cli.main([*argv, "--force"]) == 0
+    lines = err.getvalue().replace("\r", "\n").strip().splitlines()
+    first = next(s for s in lines if s.startswith("stance solves:"))
+    assert re.match(r"^stance solves:\s+\d+%\|.*\| [3-5]/6 ", first), first
+    assert re.match(r"^stance solves: 100%\|.*\| 6/6 ", lines[-1]), lines[-1]
+    # --no-progress, or not a terminal: nothing on stderr
+    err = _Terminal()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        assert lib_cli.main([*argv, "--force", "--no-progress"]) == 0
+    assert err.getvalue() == ""
+    assert _lib(*argv, "--force")[2] == ""
+    # the function's own default: no bar
+    with contextlib.redirect_stderr(io.StringIO()) as quiet:
+        lib_cli.build(load_spec(mini), out, force=True)
+    assert quiet.getvalue() == ""
+
+
+def test_build_makes_every_missing_parent_directory(mini, tmp_path):
+    out = tmp_path / "a" / "b" / "lib.h5"
+    rep = lib_cli.build(load_spec(mini), out)
+    assert rep.path == out and read_library(out).converged.all()
+
+
+def test_build_checks_its_scheduler_before_anything(mini, tmp_path):
+    out = tmp_path / "sub" / "lib.h5"
+    with pytest.raises(lib_cli.OptionError, match="`--scheduler` must be"):
+        lib_cli.build(load_spec(mini), out, scheduler="http://127.0.0.1:8786")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_library_that_fails_its_checksum_is_rebuilt(mini, tmp_path):
+    """A value changed in place keeps the file readable; only the checksums see it."""
+    out = tmp_path / "lib.h5"
+    assert _build(mini, out)[0] == 0
+    with h5py.File(out, "r+") as f:
+        f["entries/duration"][0, 0] += 1e-3
+    read_library(out, verify=False)  # still a readable library
+    status, std, _ = _build(mini, out)
+    assert status == 0 and int(_report(std)["solved"]) == 6
+    read_library(out, verify=True)
+
+
+def test_a_work_dir_is_removed_only_if_it_is_the_published_builds(mini, tmp_path):
+    spec = load_spec(mini)
+    out = tmp_path / "lib.h5"
+    parts = out.with_name("lib.h5.parts")
+    lib_cli.build(spec, out)
+    assert not lib_cli._remove_finished_parts(parts, spec.sha256)  # no directory
+    parts.mkdir()
+    (parts / "note.txt").write_text("not a work directory of this spec")
+    assert not lib_cli._remove_finished_parts(parts, spec.sha256)
+    assert (parts / "note.txt").exists()
+    (parts / "spec.json").write_text("{not json")  # unreadable: kept, for the build to report
+    assert not lib_cli._remove_finished_parts(parts, spec.sha256)
+    assert parts.exists()
+
+
+def test_validate_json_and_spec_json_are_indented_by_one(incomplete):
+    for argv in (["validate", str(LIB_11), "--json"], ["spec", str(TINY)]):
+        status, std, _ = _lib(*argv)
+        assert status == 0
+        assert std == json.dumps(json.loads(std), indent=1) + "\n"
+
+
+def test_validate_incomplete_library_says_why_the_fresh_check_did_not_run(incomplete):
+    status, std, _ = _lib("validate", str(incomplete), "--check-heldout", "2", "--json")
+    assert status == lib_cli.EXIT_INVALID
+    assert json.loads(std)["summary"]["fresh_check"] == "not run: IncompleteLibraryError"
+
+
+def test_validate_check_heldout_with_no_testable_point_has_no_ratios(one_failed):
+    # seed 2 draws its one point in a cell with the failed corner (0, 0, 0)
+    status, std, _ = _lib(
+        "validate", str(one_failed), "--check-heldout", "1", "--seed", "2", "--json"
+    )
+    assert status == 0
+    assert json.loads(std)["summary"]["fresh_check"] == {
+        "points": 1,
+        "seed": 2,
+        "tested": 0,
+        "covered": 0,
+        "skipped": 1,
+        "max_ratio": None,
+        "median_ratio": None,
+    }
+
+
+def test_build_with_dask_missing_exits_5_on_one_line(mini, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # `import distributed` fails
+    status, std, err = _build(mini, tmp_path / "lib.h5", "--scheduler", "tcp://127.0.0.1:8786")
+    assert status == lib_cli.EXIT_MISSING_EXTRA and std == ""
+    assert "dask" in _one_line(err, "hopper-library: ").lower()
+
+
+def test_an_interrupted_build_exits_130_and_says_the_shards_are_kept(mini, tmp_path, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lib_cli, "build", interrupted)
+    status, std, err = _build(mini, tmp_path / "lib.h5")
+    assert status == lib_cli.EXIT_INTERRUPTED and std == ""
+    assert err == "hopper-library: interrupted; finished shards are kept, rerun to resume\n"
+
+
+def test_build_reports_its_own_wall_time(mini, tmp_path):
+    spec, out = load_spec(mini), tmp_path / "lib.h5"
+    for _ in range(2):  # a build, then an up-to-date rerun
+        t0 = time.perf_counter()
+        rep = lib_cli.build(spec, out)
+        assert 0 < rep.wall_time <= time.perf_counter() - t0
+
+
+def test_restart_discards_the_kept_shards_of_this_spec(mini, tmp_path):
+    out = tmp_path / "lib.h5"
+    assert _build(mini, out, "--keep-parts")[0] == 0
+    status, std, _ = _build(mini, out, "--restart", "--keep-parts")
+    assert status == 0 and (int(_report(std)["solved"]), int(_report(std)["resumed"])) == (6, 0)
+
+
+def test_nothing_converged_message_in_full(mini, tmp_path):
+    out = tmp_path / "lib.h5"
+    with pytest.raises(lib_cli.NothingConvergedError) as info:
+        lib_cli.build(load_spec(mini, [NO_CONVERGENCE]), out)
+    assert str(info.value) == (
+        f"none of the 4 entries converged, so the library was not published ({str(out)!r} is "
+        f"unchanged); the shards are kept in {str(out) + '.parts'!r}: fix the spec and rerun "
+        "with --restart, or rerun with --force to publish it."
+    )
+
+
+def test_a_published_file_that_cannot_be_read_back_exits_4(mini, tmp_path, monkeypatch):
+    """The file the build reports is validated as it is on disk, after the build."""
+    out = tmp_path / "lib.h5"
+    real_build = lib_cli.build
+
+    def build_then_damage(*args, **kwargs):
+        rep = real_build(*args, **kwargs)
+        out.write_text("not a library\n")  # e.g. replaced by another process meanwhile
+        return rep
+
+    monkeypatch.setattr(lib_cli, "build", build_then_damage)
+    status, std, err = _build(mini, out)
+    assert status == lib_cli.EXIT_LIBRARY
+    assert std.split("\n")[1] == "converged None/None, feasible None, worst residual None"
+    assert err.startswith("PROBLEM: LibraryUnreadableError")
+    assert err.endswith(
+        f"hopper-library: {out} was published but fails validation (1 problem(s))\n"
+    )
+
+
+def test_build_given_a_scheduler_runs_on_it_or_fails(mini, tmp_path, monkeypatch):
+    """Never silently local: with nothing listening at the address the build fails."""
+    import jobs.execute as ex
+
+    monkeypatch.setattr(ex, "DASK_CONNECT_TIMEOUT", "1s")
+    out = tmp_path / "lib.h5"
+    with pytest.raises(OSError, match="Timed out trying to connect to tcp://127.0.0.1:9 after 1 s"):
+        lib_cli.build(load_spec(mini), out, scheduler="tcp://127.0.0.1:9")
+    assert not out.exists()
