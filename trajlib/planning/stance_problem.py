@@ -185,7 +185,8 @@ class StanceSolution:
     duration : float
         T, s.
     iterations : int
-        Newton iterations of the last solve_bvp call.
+        Newton iterations of the whole solve: summed over every attempt (the first, a
+        restart from the exact seed, each homotopy step), whichever solver ran.
     branch : str
         Which local optimum: ``"fixed"``, ``"primary"`` (T inside the window) or
         ``"outside-window"``.
