@@ -578,6 +578,14 @@ def test_sim_config_defaults_horizon_and_refusals():
     _refused(lambda: SimConfig(hops=0), "hops", 0, "must be >= 1")
     _refused(lambda: SimConfig(hops=0.5), "hops", 0.5, "must be >= 1")
     _refused(lambda: SimConfig(dt=0.0), "dt", 0.0, "must be > 0")
+    # a hard stop that would run no step (or never stop) is refused, not a silent empty run
+    assert SimConfig(t_max=1).t_max == 1.0 and type(SimConfig(t_max=1).t_max) is float
+    for bad in (0.0, -1.0):
+        _refused(lambda b=bad: SimConfig(t_max=b), "t_max", bad, "must be > 0")
+    _refused(lambda: SimConfig(t_max=math.nan), "t_max", math.nan, "must be finite")
+    _refused(lambda: SimConfig(t_max=math.inf), "t_max", math.inf, "must be finite")
+    _refused(lambda: SimConfig(hops=math.nan), "hops", math.nan, "must be finite")
+    _refused(lambda: SimConfig(hops=math.inf), "hops", math.inf, "must be finite")
 
 
 def test_initial_state_and_apex_state():

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from ..model.errors import ParameterError
-from ..model.params import GaitTarget, HopperParams, check_positive
+from ..model.params import GaitTarget, HopperParams, check_finite, check_positive
 from .controllers.base import Controller, Observation
 from .noise import NoiseModel, NoiseSource
 from .phases import (
@@ -115,7 +115,7 @@ class SimConfig:
     hops : int
         The run ends at the apex after the ``hops``-th liftoff.
     t_max : float or None
-        Hard stop, s (default: :data:`HORIZON_PER_HOP` per hop).
+        Hard stop, s, finite and > 0 (default: :data:`HORIZON_PER_HOP` per hop).
     limits : FailureLimits
     contact : ContactModel
     actuation : Actuation
@@ -134,9 +134,11 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dt", check_positive("dt", self.dt))
-        if int(self.hops) < 1:
+        if int(check_finite("hops", self.hops)) < 1:
             raise ParameterError("hops", self.hops, "must be >= 1")
         object.__setattr__(self, "hops", int(self.hops))
+        if self.t_max is not None:  # a NaN or t_max <= 0 would run no step at all
+            object.__setattr__(self, "t_max", check_positive("t_max", self.t_max))
 
     @property
     def horizon(self) -> float:
