@@ -1025,3 +1025,70 @@ def test_scheduler_addresses_with_malformed_brackets_are_refused(address):
 def test_option_error_is_a_value_error():
     assert issubclass(OptionError, ValueError) and issubclass(OptionError, TrajlibError)
     assert DASK_SCHEMES == ("tcp", "tls", "ws", "wss", "ucx")
+
+
+# --- what the first mutation run of jobs.shards left ------------------------------------
+
+
+def test_store_refusals_in_full(tiny, tmp_path):
+    ShardStore(tmp_path, tiny)
+    other = load_spec(TINY, ["heldout.seed=12"])
+    with pytest.raises(WorkDirError) as info:
+        ShardStore(tmp_path, other)
+    assert str(info.value) == (
+        f"work directory {str(tmp_path)!r} holds shards of another grid spec "
+        f"(sha256 {tiny.sha256[:12]}, this one {other.sha256[:12]}); remove it or use --restart."
+    )
+    raw = _raw_tiny()
+    raw["axes"] = {k: raw["axes"][k] for k in ("dl", "gamma", "dx")}
+    with pytest.raises(WorkDirError) as info:
+        ShardStore(tmp_path, parse_spec(raw))
+    assert str(info.value) == (
+        f"work directory {str(tmp_path)!r} holds shards of this grid spec with its axes in "
+        "another order (['gamma', 'dx', 'dl'], this one ['dl', 'gamma', 'dx']); a shard's flat "
+        "indices mean other points there. Remove it or use --restart."
+    )
+    (tmp_path / "spec.json").write_text("{not json")
+    with pytest.raises(WorkDirError) as info:
+        ShardStore(tmp_path, tiny)
+    assert str(info.value).startswith(f"{str(tmp_path / 'spec.json')!r} is unreadable (")
+    assert str(info.value).endswith("); remove the work directory.")
+
+
+def test_store_spec_file_is_sorted_json_indented_by_one(tiny, tmp_path):
+    ShardStore(tmp_path, tiny)
+    text = (tmp_path / "spec.json").read_text()
+    assert text == json.dumps(json.loads(text), indent=1, sort_keys=True)
+
+
+def test_an_axis_order_that_is_not_a_list_counts_as_not_recorded(tiny, tmp_path):
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps({"sha256": tiny.sha256, "axes": "gamma,dx,dl"}))
+    ShardStore(tmp_path, tiny)  # not refused as another order; recorded again
+    assert json.loads(spec_file.read_text())["axes"] == ["gamma", "dx", "dl"]
+
+
+def test_a_shard_with_only_one_of_its_marks_is_absent(tiny, tmp_path):
+    store = ShardStore(tmp_path, tiny)
+    task = plan_grid(tiny)[0]
+    spec_bytes = np.frombuffer(tiny.layout_sha256.encode(), dtype=np.uint8)
+    np.savez(store.path(task), _spec=spec_bytes, status=np.zeros(3, np.int8))
+    assert store.load(task) is None
+    np.savez(store.path(task), _ids=task.ids, status=np.zeros(3, np.int8))
+    assert store.load(task) is None
+
+
+def test_a_shard_whose_spec_mark_is_not_utf8_is_absent(tiny, tmp_path):
+    store = ShardStore(tmp_path, tiny)
+    task = plan_grid(tiny)[0]
+    mark = np.frombuffer(b"\xff\xfe" + tiny.layout_sha256.encode()[2:], dtype=np.uint8)
+    np.savez(store.path(task), _ids=task.ids, _spec=mark, status=np.zeros(3, np.int8))
+    assert store.load(task) is None
+
+
+def test_atomic_write_keeps_the_reason_of_an_os_error(tmp_path):
+    target = tmp_path / "missing" / "grid-000000.npz"
+    with pytest.raises(FileNotFoundError) as info:
+        _atomic_write(target, lambda fh: fh.write(b"x"))
+    assert info.value.strerror == "No such file or directory"
+    assert str(info.value) == f"[Errno 2] No such file or directory: {str(target)!r}"
