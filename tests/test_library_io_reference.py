@@ -772,7 +772,9 @@ def test_reader_refuses_a_missing_dataset(tmp_path, name):
     [
         "schema_version",
         "complete",
+        "manifest",
         "axis_names",
+        "params",
         "cost",
         "convention",
         "constants",
@@ -780,10 +782,17 @@ def test_reader_refuses_a_missing_dataset(tmp_path, name):
     ],
 )
 def test_reader_refuses_a_missing_root_attribute(tmp_path, attr):
+    """Each as missing: a missing `manifest` was "not valid JSON (root attribute `manifest`
+    is missing.)", a LibraryCorruptError, and a missing `params` "not a valid HopperParams"."""
+
     def edit(f):
-        del f.attrs[attr]
+        if attr != "manifest":
+            del f.attrs[attr]
 
     path = _raw(tmp_path / "raw.h5", edit=edit)
+    if attr == "manifest":
+        with h5py.File(path, "a") as f:
+            del f.attrs["manifest"]
     with pytest.raises(LibraryFormatError) as info:
         read.read_library(path)
     assert type(info.value) is LibraryFormatError

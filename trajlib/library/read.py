@@ -143,8 +143,10 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
         raise IncompleteLibraryError(
             "root attribute `complete` is not set: the writer did not finish."
         )
+    # Read outside the try: a missing attribute's LibraryFormatError is a ValueError too.
+    text = _attr(f, "manifest")
     try:
-        manifest = json.loads(_attr(f, "manifest"))
+        manifest = json.loads(text)
     except ValueError as exc:
         raise LibraryCorruptError(
             f"root attribute `manifest` is not valid JSON ({exc}); the file is damaged."
@@ -194,8 +196,9 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
         k: (v.decode() if isinstance(v, bytes) else (v.item() if hasattr(v, "item") else v))
         for k, v in f.attrs.items()
     }
+    text = _attr(f, "params")
     try:
-        params = HopperParams(**json.loads(_attr(f, "params")))
+        params = HopperParams(**json.loads(text))
     except (TypeError, ValueError) as exc:
         raise LibraryFormatError(
             f"root attribute `params` is not a valid HopperParams: {exc}"
