@@ -1339,6 +1339,50 @@ def test_validator_fraction_at_its_limit(written):
     assert rep.problems == ("only 7 of 9 entries converged (need 100%).",)
 
 
+def _five_by_five(tmp_path: Path, converged: int, residual=None) -> Path:
+    """A written 5 x 5 library of 2 time samples whose first ``converged`` entries
+    converged (C order), without held-out check; ``residual``: their max_residual."""
+    g = (5, 5)
+    conv = (np.arange(25) < converged).reshape(g)
+    rec = container.empty_records(g)
+    rec["status"][conv] = 0
+    rec["max_residual"][conv] = 1e-9 if residual is None else residual
+    rec["bc_residual"][conv] = 1e-10
+    flat, psi, dur = np.full(g + (2, 4, 2), NAN), np.full(g + (3, 2), NAN), np.full(g, NAN)
+    flat[conv], psi[conv], dur[conv] = 0.5, 0.0, 0.25
+    axes = (container.Axis("a", np.arange(5.0), "1"), container.Axis("b", np.arange(5.0), "1"))
+    lib = container.StanceLibrary(
+        axes,
+        np.array([0.0, 1.0]),
+        flat,
+        psi,
+        dur,
+        rec,
+        HopperParams(),
+        {},
+        "consistent",
+        {},
+        {"solver": {"tol": 1e-6}},
+    )
+    return write.write_library(tmp_path / f"lib-{converged}.h5", lib)
+
+
+@pytest.mark.parametrize(("converged", "fraction"), [(7, 0.28), (14, 0.56)])
+def test_validator_fraction_k_of_n_is_enough(tmp_path, converged, fraction):
+    """k of n converged meets min_converged = k/n. In floating point 0.28 * 25 is
+    7.000000000000001 and 0.56 * 25 is 14.000000000000002, so comparing k with
+    min_converged * n reported "only 7 of 25 entries converged (need 28%)"."""
+    assert fraction == converged / 25 and fraction * 25 > converged
+    path = _five_by_five(tmp_path, converged)
+    rep = validate.validate_library(path, min_converged=fraction, require_heldout=False)
+    assert rep.ok, rep.problems
+    above = np.nextafter(fraction, 1.0)
+    rep = validate.validate_library(path, min_converged=above, require_heldout=False)
+    assert rep.problems == (
+        f"only {converged} of 25 entries converged (need {round(100 * fraction)}%).",
+    )
+
+
 def test_validator_residual_at_its_limit(written, variants):
     path, _, _ = written
     assert validate.validate_library(path, min_converged=0.5, max_residual=7e-7).ok

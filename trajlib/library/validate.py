@@ -129,7 +129,8 @@ def validate_library(
         worst_bc_residual=float(lib.records["bc_residual"][conv].max()) if res.size else None,
         failures={str(int(k)): int(v) for k, v in zip(codes, counts, strict=True)},
     )
-    if n == 0 or conv.sum() < min_converged * n:
+    # The fraction, not min_converged * n: 0.28 * 25 is 7.000000000000001, above 7 of 25.
+    if n == 0 or conv.sum() / n < min_converged:
         problems.append(
             f"only {int(conv.sum())} of {n} entries converged (need {min_converged:.0%})."
         )
