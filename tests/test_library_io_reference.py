@@ -1383,6 +1383,22 @@ def test_validator_fraction_k_of_n_is_enough(tmp_path, converged, fraction):
     )
 
 
+def test_validator_a_nan_residual_does_not_hide_the_others(tmp_path):
+    """A converged entry with a NaN residual made the worst residual NaN, and NaN > tol is
+    False: the check passed, whatever the other entries' residuals (here 1e3)."""
+    residual = np.full(3, 1e-9)
+    residual[1] = NAN
+    path = _five_by_five(tmp_path, 3, residual)
+    rep = validate.validate_library(path, min_converged=0.1, require_heldout=False)
+    assert rep.problems == ("worst residual of a converged entry is nan > 1e-06.",)
+    residual[2] = 1e3
+    (tmp_path / "large").mkdir()
+    path = _five_by_five(tmp_path / "large", 3, residual)
+    rep = validate.validate_library(path, min_converged=0.1, require_heldout=False)
+    assert rep.problems == ("worst residual of a converged entry is nan > 1e-06.",)
+    assert np.isnan(rep.summary["worst_residual"])
+
+
 def test_validator_residual_at_its_limit(written, variants):
     path, _, _ = written
     assert validate.validate_library(path, min_converged=0.5, max_residual=7e-7).ok

@@ -134,7 +134,7 @@ def validate_library(
         problems.append(
             f"only {int(conv.sum())} of {n} entries converged (need {min_converged:.0%})."
         )
-    if tol is not None and res.size and res.max() > tol:
+    if tol is not None and res.size and not res.max() <= tol:  # a NaN residual fails too
         problems.append(f"worst residual of a converged entry is {res.max():.3g} > {tol:.3g}.")
     h = lib.heldout
     if h is None:
