@@ -1765,6 +1765,21 @@ def test_library_online_failure_flies_the_pd():
         assert c.command(lo._replace(t=1.26)) != c._pd.command(lo._replace(t=1.26))
 
 
+def test_library_pd_stance_reports_a_late_touchdown():
+    # the flight plan ended 50 ms before the touchdown, and no stance plan can be made:
+    # the PD flies the stance, and the touchdown still reports "late" (it was dropped)
+    from trajlib.library.lookup import OutsideGridError
+
+    src = FakeSource(OutsideGridError("x", "dx", 9.0, (0, 1), 0))
+    c, _ = _lib(src, online=lambda d: _sol(False, None), shift=0.0)
+    c.plan = _const_plan(0.0, 0.4, {"gamma": 0.0, "dgamma": 0.0, "tau": 0.0}, FLIGHT_CH)
+    info = c.on_touchdown(_td_obs(t=0.45))
+    assert info["plan_source"] == 2 and info["late"] == pytest.approx(0.05, abs=1e-15)
+    c.on_liftoff(_obs(t=0.7, y=0.5, dy=2.0))
+    on_time = c.on_touchdown(_td_obs(t=c.plan.end))
+    assert on_time["plan_source"] == 2 and "late" not in on_time
+
+
 def test_library_online_success_warm_start_and_next_touchdown():
     from trajlib.library.lookup import OutsideGridError
 

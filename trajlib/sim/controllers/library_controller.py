@@ -337,6 +337,7 @@ class LibraryController(PlanTracker):
     def on_touchdown(self, obs: Observation) -> dict:
         self._pd.on_touchdown(obs)
         self._pd_phase = False
+        late = self._late(obs)  # the tracker's record of it is lost when no plan is made
         t0 = time.perf_counter()
         try:
             return super().on_touchdown(obs)
@@ -344,7 +345,7 @@ class LibraryController(PlanTracker):
             elapsed = time.perf_counter() - t0
             self.plan, self._pd_phase = None, True
             self.solves.append({"kind": "stance", "t": obs.t, "time": elapsed} | none.log)
-            return none.info | {"solve_time": elapsed}
+            return late | none.info | {"solve_time": elapsed}
 
     def on_liftoff(self, obs: Observation) -> dict:
         self._pd.on_liftoff(obs)  # keeps its stance time and target current

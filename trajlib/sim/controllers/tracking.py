@@ -311,10 +311,14 @@ class PlanTracker(RaibertPlacement, Controller):
 
     # --- contact changes ------------------------------------------------------------------
 
-    def on_touchdown(self, obs: Observation) -> dict:
-        info = {}
+    def _late(self, obs: Observation) -> dict:
+        """``{"late": s}`` if the flight plan ended before this touchdown, else ``{}``."""
         if self.plan is not None and not self.stance and obs.t > self.plan.end:
-            info["late"] = obs.t - self.plan.end
+            return {"late": obs.t - self.plan.end}
+        return {}
+
+    def on_touchdown(self, obs: Observation) -> dict:
+        info = self._late(obs)
         self.stance = True
         self._ef = [0.0] * _N_ERRORS
         t0 = time.perf_counter()
