@@ -1866,3 +1866,18 @@ def test_library_in_process_lookup_flies_the_library():
     pt = c.solves[0]["point"]
     assert list(pt) == ["gamma", "dx", "dl"] and pt["gamma"] == o.gamma
     assert pt["dl"] == pytest.approx(o.dy * math.cos(o.gamma) - o.dx * math.sin(o.gamma))
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "reason"),
+    [("k_dx", -0.01, "must be >= 0"), ("T_s", 0.0, "must be > 0"), ("T_s", -0.2, "must be > 0")],
+)
+def test_tracking_config_refuses_a_negative_gain_or_a_stance_time_not_above_zero(
+    field, value, reason
+):
+    import trajlib as tl
+
+    with pytest.raises(tl.ParameterError) as info:
+        tl.TrackingConfig(**{field: value})
+    assert (info.value.field, info.value.value, info.value.reason) == (field, value, reason)
+    assert tl.TrackingConfig(k_dx=0.0).k_dx == 0.0 and tl.TrackingConfig(T_s=0.2).T_s == 0.2

@@ -193,6 +193,9 @@ class TrackingConfig:
         check_positive("friction_reserve", self.friction_reserve, allow_zero=True)
         check_positive("leg_length_reserve", self.leg_length_reserve, allow_zero=True)
         check_positive("cone_offset", self.cone_offset, allow_zero=True)
+        check_positive("k_dx", self.k_dx, allow_zero=True)
+        if self.T_s is not None:  # 0 would silently mean the default in the placement
+            check_positive("T_s", self.T_s)
 
 
 def _time_stats(values) -> dict:
