@@ -224,6 +224,7 @@ def test_hermite_refuses_bad_nodes(nodes):
         _Hermite(nodes, np.zeros((3, 1, n)))
     assert info.value.field == "nodes"
     assert info.value.reason == "must be strictly increasing, 2 or more"
+    assert np.array_equal(np.asarray(info.value.value, dtype=float), np.asarray(nodes, float))
 
 
 def test_hermite_two_nodes_are_one_quintic():
@@ -457,6 +458,7 @@ def test_outside_time_message_names_the_first_bad_time():
         tr.evaluate([0.1, math.nan])
     assert str(info.value) == "`t` must be finite real numbers, but got [0.1, nan]."
     assert isinstance(info.value.__cause__, ParameterError)
+    assert info.value.__cause__.field == "t"
     with pytest.raises(ExtrapolationError, match="finite"):
         tr.flat(math.inf, extrapolate=True)
 
@@ -580,6 +582,7 @@ def test_uniform_times_sample_and_counts():
             with pytest.raises(ParameterError) as info:
                 call(bad)
             assert (info.value.field, info.value.reason) == ("n", "must be an integer >= 2")
+            assert info.value.value is bad
 
 
 def test_resampled_is_a_sampled_trajectory_on_uniform_nodes():
