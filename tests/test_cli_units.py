@@ -1092,6 +1092,7 @@ def test_library_help_describes_every_command_and_option(monkeypatch, capsys):
     top = _help([], monkeypatch, capsys)
     assert top.startswith("usage: hopper-library ")
     assert "``hopper-library``: build a stance library from a grid spec, or validate one." in top
+    assert "Usage::" not in top  # the description is the docstring's first paragraph only
     for line in (
         "build build or resume a library",
         "validate check a library file; non-zero exit on any problem",
