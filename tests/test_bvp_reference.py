@@ -29,7 +29,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from numpy.polynomial import Polynomial
+from references import quintic
 from scipy.integrate import quad, simpson, solve_ivp
 from scipy.optimize import brentq, minimize_scalar
 
@@ -73,20 +73,10 @@ def _generic():
     return _boundary([0.48, 0.21, -1.3, 0.7, 2.1, -3.4], [0.5, -0.17, 0.9, -0.4, -1.6, 2.7])
 
 
-def _quintic(start3, end3, T) -> Polynomial:
-    """The quintic in t meeting (p, ṗ, p̈) at t = 0 and t = T: a 6×6 linear solve."""
-    rows = []
-    for t in (0.0, T):
-        rows.append([t**k for k in range(6)])
-        rows.append([k * t ** (k - 1) if k >= 1 else 0.0 for k in range(6)])
-        rows.append([k * (k - 1) * t ** (k - 2) if k >= 2 else 0.0 for k in range(6)])
-    return Polynomial(np.linalg.solve(np.array(rows), np.array([*start3, *end3], dtype=float)))
-
-
 def _quintics(boundary, T):
     """[l(t), γ(t)] of the min-jerk stance (Y = [l, γ, l̇, γ̇, l̈, γ̈])."""
     s, e = np.asarray(boundary.start), np.asarray(boundary.end)
-    return [_quintic(s[i::2], e[i::2], T) for i in range(2)]
+    return [quintic(s[i::2], e[i::2], T) for i in range(2)]
 
 
 def _jerk_cost(poly, T) -> float:

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from numpy.polynomial import Polynomial
 from numpy.polynomial import chebyshev as C
+from references import quintic
 from scipy.integrate import quad
 from scipy.optimize import brentq
 
@@ -73,15 +73,6 @@ def _poly(N, seed):
     return C.Chebyshev(coef, domain=[0, 1])
 
 
-def _quintic(start3, end3, T) -> Polynomial:
-    rows = []
-    for t in (0.0, T):
-        rows.append([t**k for k in range(6)])
-        rows.append([k * t ** (k - 1) if k >= 1 else 0.0 for k in range(6)])
-        rows.append([k * (k - 1) * t ** (k - 2) if k >= 2 else 0.0 for k in range(6)])
-    return Polynomial(np.linalg.solve(np.array(rows), np.array([*start3, *end3], dtype=float)))
-
-
 class Stance:
     """The ρ_u = 0 stance: Y = [l, γ, l̇, γ̇, l̈, γ̈], costates P, w = −P_acc/(2W)."""
 
@@ -113,7 +104,7 @@ class Stance:
         return g
 
     def quintics(self, T):
-        return [_quintic(self.start[i::2], self.end[i::2], T) for i in range(2)]
+        return [quintic(self.start[i::2], self.end[i::2], T) for i in range(2)]
 
     def Z(self, T, s):
         """States and consistent costates (P_pos = −2Wj″, P_vel = 2Wj′, P_acc = −2Wj)."""

@@ -31,6 +31,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from references import quintic
 
 DATA = Path(__file__).parent / "data"
 ODD = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
@@ -864,20 +865,6 @@ def test_time_stats_and_summary():
     assert got["flight_plans"] == {"count": 1, "median_s": 0.1, "max_s": 0.1, "total_s": 0.1}
 
 
-def _quintic(g0, v0, g1, v1, T):
-    A = np.array(
-        [
-            [1, 0, 0, 0, 0, 0],
-            [0, 1, 0, 0, 0, 0],
-            [0, 0, 2, 0, 0, 0],
-            [1, T, T**2, T**3, T**4, T**5],
-            [0, 1, 2 * T, 3 * T**2, 4 * T**3, 5 * T**4],
-            [0, 0, 2, 6 * T, 12 * T**2, 20 * T**3],
-        ]
-    )
-    return np.linalg.solve(A, [g0, v0, 0.0, g1, v1, 0.0])
-
-
 def test_closed_form_flight_by_hand():
     p = _odd()
     c = _tracker(params=p)
@@ -896,7 +883,7 @@ def test_closed_form_flight_by_hand():
     plan = ref.plan
     assert plan.t0 == 0.5 and plan.T == pytest.approx(T, rel=1e-12) and plan.n == 2001
     assert plan.names == FLIGHT_CH
-    co = _quintic(-0.09, -0.5, gd, dg_td, T)
+    co = quintic([-0.09, -0.5, 0.0], [gd, dg_td, 0.0], T).coef
     for k in (0, 1, 700, 1333, 2000):
         t = T * k / 2000
         powers = np.array([t**i for i in range(6)])

@@ -25,6 +25,7 @@ from dataclasses import FrozenInstanceError, fields
 import numpy as np
 import pytest
 from numpy.polynomial import Polynomial
+from references import quintic
 from scipy.integrate import quad
 
 import trajlib as tl
@@ -56,15 +57,6 @@ T = 0.37  # s
 
 
 # --- references ----------------------------------------------------------------------
-
-
-def ref_quintic(start, end, duration) -> Polynomial:
-    """The quintic in t on [0, duration] with [p, p', p''] = start at 0 and end at duration."""
-    rows = []
-    for x in (0.0, duration):
-        for k in range(3):
-            rows.append([math.perm(j, k) * x ** (j - k) if j >= k else 0.0 for j in range(6)])
-    return Polynomial(np.linalg.solve(np.array(rows), np.r_[start, end]))
 
 
 def derivs(p: Polynomial, x, n: int) -> np.ndarray:
@@ -187,7 +179,7 @@ def test_hermite_reproduces_a_quintic_off_the_nodes():
 
 def _ref_piece(s_a, s_b, ends_a, ends_b):
     """The interval's quintic in (s − s_a) from the Hermite data at both ends."""
-    return ref_quintic(ends_a, ends_b, s_b - s_a)
+    return quintic(ends_a, ends_b, s_b - s_a)
 
 
 def test_hermite_of_a_non_polynomial_is_piecewise_with_the_right_interval_at_nodes():
@@ -228,7 +220,7 @@ def test_hermite_refuses_bad_nodes(nodes):
 
 
 def test_hermite_two_nodes_are_one_quintic():
-    p = ref_quintic([0.3, -1.2, 2.5], [-0.4, 0.7, -3.1], 1.0)
+    p = quintic([0.3, -1.2, 2.5], [-0.4, 0.7, -3.1], 1.0)
     vals = derivs(p, np.array([0.0, 1.0]), 2)[:, None, :]
     herm = _Hermite([0.0, 1.0], vals)
     s = np.linspace(0.0, 1.0, 13)
@@ -343,8 +335,8 @@ def test_integrate_attitude_in_stance_against_quadrature():
 
 
 WEIGHTS = (1.3, 0.7 * P.l0**2)
-LT = ref_quintic([0.5, -2.1, 30.0], [0.45, 1.9, -12.0], T)  # l(t)
-GT = ref_quintic([0.12, 0.6, -4.0], [-0.1, -0.9, 3.0], T)  # γ(t)
+LT = quintic([0.5, -2.1, 30.0], [0.45, 1.9, -12.0], T)  # l(t)
+GT = quintic([0.12, 0.6, -4.0], [-0.1, -0.9, 3.0], T)  # γ(t)
 
 
 def fake_sol(s):
@@ -643,13 +635,13 @@ def test_liftoff_state_fields_defaults_and_refusals():
 def test_flight_quintic_is_the_minimum_jerk_quintic():
     start, end, dur = [0.2, -1.1, 3.0], [-0.15, 0.4, -2.0], 0.43
     c = flight_quintic(*start, *end, dur)
-    p = ref_quintic(start, end, dur)
+    p = quintic(start, end, dur)
     np.testing.assert_allclose(c, p.coef * dur ** np.arange(6), rtol=1e-12, atol=1e-14)
     # vectorised over sets
     cv = flight_quintic(*np.array([start, start]).T, *np.array([end, end]).T, [dur, 2 * dur])
     assert cv.shape == (6, 2)
     np.testing.assert_allclose(cv[:, 0], c, rtol=1e-14)
-    p2 = ref_quintic(start, end, 2 * dur)
+    p2 = quintic(start, end, 2 * dur)
     np.testing.assert_allclose(cv[:, 1], p2.coef * (2 * dur) ** np.arange(6), rtol=1e-11)
 
 
@@ -659,7 +651,7 @@ def _flight_reference(lo, gamma_d, y_lo):
     Tf = (lo.dy + np.sqrt(lo.dy**2 + 2 * g * (y_lo - y_td))) / g
     dy_td = lo.dy - g * Tf
     dgamma_td = -(lo.dx * np.cos(gamma_d) + dy_td * np.sin(gamma_d)) / P.l0
-    gam = ref_quintic([lo.gamma, lo.dgamma, lo.ddgamma], [gamma_d, dgamma_td, 0.0], Tf)
+    gam = quintic([lo.gamma, lo.dgamma, lo.ddgamma], [gamma_d, dgamma_td, 0.0], Tf)
     return Tf, dy_td, dgamma_td, gam
 
 
@@ -728,7 +720,7 @@ def test_flight_bvp_is_the_closed_form_with_its_costates():
     sol = solve_flight_bvp(start, end, dur)
     assert sol.status == 0 and sol.success
     assert sol.x[0] == 0.0 and sol.x[-1] == 1.0
-    p = ref_quintic(start, end, dur)
+    p = quintic(start, end, dur)
     s = np.linspace(0.0, 1.0, 37)
     t = s * dur
     Z = sol.sol(s)
@@ -771,7 +763,7 @@ def test_flight_bvp_hands_solve_bvp_the_hamiltonian_system(monkeypatch):
     assert (kw2["tol"], kw2["max_nodes"]) == (1e-6, 300)
     # the initial guess is the closed form with its costates, on 9 uniform nodes
     np.testing.assert_array_equal(x, np.linspace(0.0, 1.0, 9))
-    d = derivs(ref_quintic(start, end, dur), x * dur, 5)
+    d = derivs(quintic(start, end, dur), x * dur, 5)
     guess = np.stack([d[0], d[1], d[2], -2 * d[5], 2 * d[4], -2 * d[3]])
     np.testing.assert_allclose(y, guess, rtol=1e-9, atol=1e-9 * np.max(np.abs(guess)))
     Z = np.random.default_rng(3).normal(size=(6, 4))
