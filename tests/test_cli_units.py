@@ -1199,7 +1199,7 @@ def test_a_work_dir_is_removed_only_if_it_is_the_published_builds(mini, tmp_path
     assert parts.exists()
 
 
-def test_validate_json_and_spec_json_are_indented_by_one(incomplete):
+def test_validate_json_and_spec_json_are_indented_by_one():
     for argv in (["validate", str(LIB_11), "--json"], ["spec", str(TINY)]):
         status, std, _ = _lib(*argv)
         assert status == 0
