@@ -1282,6 +1282,8 @@ def test_phase_one_that_does_not_converge(nom, hopper):
     assert c.solver_status == "Maximum_Iterations_Exceeded"
     assert (c.n_nodes, c.refinements, c.tightening, c.active) == (9, 0, TIGHT0, ())
     assert c.dual_infeasibility > 0 and c.unconstrained_cost > 0
+    # One iteration of the NLP and one of phase 1: "over all attempts (phase 1 included)".
+    assert c.iterations == 2
 
 
 class _Raising:

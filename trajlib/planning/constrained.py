@@ -875,6 +875,7 @@ class _Solve:
         """
         common = self._common(N, tight, attempt, failed)
         r, total, sig = self._elastic(N, failed.x, ())
+        common["iterations"] = self.iterations  # phase 1's count too
         if r is None or r.status not in _ACCEPTED:
             if r is not None and self._timed_out(r):
                 return self._timeout(N, tight, attempt, r)
