@@ -1476,3 +1476,19 @@ def test_attribution_by_slack_when_no_single_family_restores(nom, hopper):
     x[3] = hopper.l0 * 1.01  # above l0 at an interior node
     names, _ = s._attribute(N8, x, sig)
     assert names == ("leg_extension", "hip_torque", "leg_force")
+
+
+def test_attribution_cut_by_the_time_limit_claims_nothing(nom, hopper):
+    """Past the deadline the drop-one solves do not run: that is no evidence that no single
+    limit's removal restores a plan (here relaxing F_max alone does)."""
+    pr = fixed(nom, hopper, F_max=30.0)
+    s = C._Solve(pr, tl.ConstrainedOptions(**OPT8), None, math.inf)
+    sig = np.zeros(6 * INNER)
+    sig[INNER + 3] = 0.5  # leg force
+    restored = (("leg_force",), "relaxing it alone restores a feasible plan")
+    assert s._attribute(N8, s.x, sig) == restored
+    s.deadline = time.perf_counter() - 1.0
+    assert s._attribute(N8, s.x, sig) == (
+        ("leg_force",),
+        "the time limit passed before each limit was relaxed alone",
+    )

@@ -922,13 +922,17 @@ class _Solve:
         with_slack = [
             k for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v > INFEASIBLE_TOL
         ]
-        alone = []
+        alone, cut = [], False
         for name in with_slack + [k for k in per if k not in with_slack]:
             r, total, _ = self._elastic(N, x, (name,))
             if r.status in _ACCEPTED and total <= INFEASIBLE_TOL:
                 alone.append(name)
+            elif r.status == "Maximum_WallTime_Exceeded":
+                cut = True  # not tried (or not finished): no evidence either way
         if len(alone) == 1:
             return tuple(alone), "relaxing it alone restores a feasible plan"
         if alone:
             return tuple(alone), "relaxing any one of them alone restores a feasible plan"
+        if cut:
+            return tuple(with_slack), "the time limit passed before each limit was relaxed alone"
         return tuple(with_slack), "no single limit's removal restores a feasible plan"
