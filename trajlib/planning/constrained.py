@@ -137,7 +137,10 @@ class ConstrainedOptions:
     max_iter : int
         IPOPT iterations per solve.
     time_limit : float
-        Wall-clock limit of the whole constrained solve (warm start excluded), s.
+        Wall-clock limit of the whole constrained solve (warm start excluded), s. It is
+        checked before each IPOPT call; each call is also limited to ``time_limit`` (the
+        compiled solver is cached per limit), so a call begun just before the deadline
+        can end up to ``time_limit`` after it.
     warm : SolverOptions
         Options of the unconstrained :func:`solve_stance` that seeds the solve.
     """
@@ -195,7 +198,8 @@ class ConstrainedSolution:
     max_violation : float
         Largest normalised constraint violation at the nodes (limits in units of m·g, l0).
     bc_residual : float
-        Largest absolute boundary-condition residual.
+        Largest absolute residual of the transcription's equality rows: the boundary
+        conditions and the rate definitions between the nodes.
     dual_infeasibility : float
         IPOPT's final (scaled) dual infeasibility.
     iterations : int
