@@ -1,4 +1,6 @@
-"""Shared fixtures: the default hopper and its nominal hop."""
+"""Shared fixtures: the default hopper and its nominal hop; the mutation test's test map."""
+
+import os
 
 import pytest
 
@@ -68,3 +70,45 @@ def _restore_sigterm():
     before = signal.getsignal(signal.SIGTERM)
     yield
     signal.signal(signal.SIGTERM, before)
+
+
+# The mutation test's map of which tests reach which function (docs/testing.md). mutmut
+# records the functions called between one test's start and its teardown, so what a module-
+# or session-scoped fixture calls is charged to the first test that uses it only: the other
+# users are then never run against those functions' mutants, which survive them. Under
+# mutmut's stats pass (MUTANT_UNDER_TEST = "stats") these two hooks keep what each shared
+# fixture called and charge it to every test that uses the fixture. Elsewhere they do
+# nothing.
+_FIXTURE_CALLS: dict[object, set[str]] = {}
+
+
+def _mutmut_calls() -> set[str] | None:
+    """mutmut's set of functions called since the last test, during its stats pass only."""
+    if os.environ.get("MUTANT_UNDER_TEST") != "stats":
+        return None
+    from mutmut.state import state
+
+    return state()._stats
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_fixture_setup(fixturedef, request):
+    calls = _mutmut_calls()
+    if calls is None or fixturedef.scope == "function":
+        yield
+        return
+    before = set(calls)
+    calls.clear()
+    yield
+    _FIXTURE_CALLS.setdefault(fixturedef, set()).update(calls)
+    calls.update(before)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_teardown(item):
+    calls = _mutmut_calls()
+    if calls is None:
+        return
+    for defs in item._fixtureinfo.name2fixturedefs.values():
+        for fixturedef in defs:
+            calls.update(_FIXTURE_CALLS.get(fixturedef, ()))
