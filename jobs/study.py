@@ -543,7 +543,9 @@ def wilson(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float, f
     z2 = z * z
     centre = (p + z2 / (2 * n)) / (1 + z2 / n)
     half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
-    return p, max(0.0, centre - half), min(1.0, centre + half)
+    # The interval holds p: at 0/n and n/n round-off can put an end on the wrong side of
+    # it (10/10: high = 1 - 1e-16; 0/3: low = 1e-17), a negative error bar in the plots.
+    return p, max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
 SPREAD_METRICS = (

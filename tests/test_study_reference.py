@@ -1240,7 +1240,12 @@ def test_plot_study_phase_change_time_figure(drawn):
 
 
 def test_plot_study_with_no_phase_change(tmp_path):
-    groups = [_group("bvp", "noise 8", 0.0, 0.0, 0.6, noise=8.0)]
+    """Also 10 of 10 runs without a failure: a Wilson upper end below the rate was a
+    negative error bar, which matplotlib refuses ("'yerr' must not contain negative
+    values"), after every run of the study."""
+    row = {"controller": "bvp", "condition": "noise 8", "noise_level": 8.0, "mismatch": "none"}
+    row |= {"mismatch_value": 0.0, "hops_target": 3, "hops": 3, "success": 1, "failure": ""}
+    groups = study.aggregate([row | {"seed": s} for s in range(10)])
     extras = {"tau_jumps_td": [], "tau_jumps_lo": [], "times_td": [], "times_lo": []}
     results = [(study.RunSpec("bvp", 8.0, 0), study.RunResult({}, {}, extras))]
     drawn = draw(tmp_path, groups, results)
@@ -1263,6 +1268,23 @@ def test_plot_study_with_no_phase_change(tmp_path):
     assert drawn.figures[2].axes[0].get_yscale() == "log"
     ((_, x, y, kw),) = drawn.errorbars
     assert x == pytest.approx([8.0 - 0.05]) and kw["label"] == "bvp"
+    z2 = study.WILSON_Z**2
+    assert y.tolist() == [1.0]
+    assert np.asarray(kw["yerr"]).tolist() == [[pytest.approx(z2 / (10 + z2), rel=1e-12)], [0.0]]
+
+
+# n at which the formula's end of 0/n rounds above 0 or that of n/n below 1 (z of 95 %)
+@pytest.mark.parametrize("n", [3, 6, 7, 10, 12, 13, 25, 28, 30])
+def test_wilson_of_none_and_all_reaches_0_and_1_exactly(n):
+    assert study.wilson(0, n)[:2] == (0.0, 0.0)
+    assert study.wilson(n, n)[::2] == (1.0, 1.0)
+
+
+def test_wilson_holds_the_rate_for_every_count_up_to_60():
+    for n in range(1, 61):
+        for k in range(n + 1):
+            p, lo, hi = study.wilson(k, n)
+            assert 0.0 <= lo <= p <= hi <= 1.0, (k, n)
 
 
 # --- refusals, the HTTP source, the counts, the report's numbers --------------------------
@@ -1517,3 +1539,4 @@ def test_wilson_is_scipys_wilson_interval(k, n, level):
     assert p == k / n
     assert lo == pytest.approx(want.low, rel=1e-12, abs=1e-15)
     assert hi == pytest.approx(want.high, rel=1e-12, abs=1e-15)
+    assert 0.0 <= lo <= p <= hi <= 1.0
