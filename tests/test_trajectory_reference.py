@@ -21,6 +21,7 @@ import math
 import re
 import time
 from dataclasses import FrozenInstanceError, fields
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -705,6 +706,7 @@ def test_plan_flight_defaults_and_refusals():
         with pytest.raises(ParameterError) as info:
             plan_flight(lo, bad, P)
         assert (info.value.field, info.value.reason) == ("gamma_d", "must lie in (−π/2, π/2) rad")
+        assert info.value.value == bad and type(info.value.value) is float
     with pytest.raises(ParameterError) as info:
         plan_flight(lo, math.nan, P)
     assert info.value.field == "gamma_d"
@@ -937,6 +939,21 @@ def test_clock_is_checked_in_both_callbacks():
         with pytest.raises(SolveTimeout, match="^stance solve exceeded its time limit$"):
             call(np.zeros(2), Z)
     make_system(deadline=time.perf_counter() + 60.0).fun(np.zeros(2), Z)
+
+
+def test_clock_at_the_deadline_has_not_exceeded_it(monkeypatch):
+    # "exceeded" is strict: a clock reading exactly the deadline still runs, one tick on stops.
+    import trajlib.planning.hamiltonian as hamiltonian_module
+
+    now = [40.0]
+    monkeypatch.setattr(hamiltonian_module, "time", SimpleNamespace(perf_counter=lambda: now[0]))
+    sys = make_system(deadline=40.0)
+    Z = random_Z(np.random.default_rng(1), 12, 2)
+    sys.fun(np.zeros(2), Z)
+    sys.fun_jac(np.zeros(2), Z)
+    now[0] = np.nextafter(40.0, 41.0)
+    with pytest.raises(SolveTimeout, match="^stance solve exceeded its time limit$"):
+        sys.fun(np.zeros(2), Z)
 
 
 @pytest.mark.parametrize("case", list(CASES))
