@@ -10,8 +10,9 @@ that start-up, not into the tests. This plugin runs the same mutants, generated 
 2. each mutant of the module is switched on in turn (mutmut's trampolines read
    ``MUTANT_UNDER_TEST`` at each call) and the tests that reach its function run, fastest
    and last killer first, until one fails or all pass;
-3. a kill counts only if the killing test then passes again unmutated; otherwise the
-   mutant is recorded as ``suspect`` (a mutant that left state behind), not as killed.
+3. every ``functools.lru_cache`` is emptied before each test, and a kill counts only if
+   the killing test then passes again unmutated; otherwise the mutant is recorded as
+   ``suspect`` (a mutant that left state behind), not as killed.
 
 A test that fails unmutated stops the run. A test that runs over its time limit (10 times
 its unmutated time plus 5 s) counts as failed, as a timeout. Usage, from the repository
@@ -29,6 +30,8 @@ test]}`` (status ``killed``, ``timeout``, ``survived``, ``no tests`` or ``suspec
 summary per module goes to stderr.
 """
 
+import functools
+import gc
 import importlib
 import json
 import os
@@ -49,8 +52,20 @@ def _alarm(signum, frame):
     raise _Timeout
 
 
+_CACHES: list = []  # every functools.lru_cache, found once the tests have imported all
+
+
+def _clear_caches() -> None:
+    """Empty every ``functools.lru_cache``: no value computed under one mutant outlives it."""
+    if not _CACHES:
+        _CACHES.extend(o for o in gc.get_objects() if isinstance(o, functools._lru_cache_wrapper))
+    for cache in _CACHES:
+        cache.cache_clear()
+
+
 def _fails(item, limit: float) -> bool:
     """Run one test with its own set-up and teardown; True if any phase failed."""
+    _clear_caches()
     old = signal.signal(signal.SIGALRM, _alarm)
     signal.setitimer(signal.ITIMER_REAL, limit)
     try:
