@@ -4,17 +4,20 @@ references written out in the test.
 References: a hand-built 3 x 3 library of 3 time samples whose every array is written out
 below; the file the writer makes, opened with raw h5py (dataset names, dtypes, shapes,
 values, chunks, filters, every attribute and its exact value, SHA-256 of every dataset
-recomputed with hashlib); the same library written with raw h5py for the reader; every
-refusal of the reader, the container and the validator with its exact message; the
-validator's summary counted by hand, with each comparison at its limit and one step
-beyond; the publisher's temporary, fsyncs, rename and what a failure leaves behind; the
-writer's git revision against a scratch git repository.
+recomputed with hashlib), and the chunks of a 10100-point held-out set and of a long time
+axis; the same library written with raw h5py for the reader; every refusal of the reader,
+the container and the validator with its exact message; the validator's summary counted
+by hand, with each comparison at its limit and one step beyond; the publisher's
+temporary, fsyncs, rename and what a failure leaves behind; the writer's git revision
+against a scratch git repository (also as the working directory) and a simulated hung
+git; its package version against a distribution put first on sys.path.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import importlib.metadata
 import json
 import os
 import platform
@@ -350,6 +353,36 @@ def test_datasets_written_out(written):
         assert f["heldout/points"].chunks == (3, 2)
 
 
+def test_heldout_chunks_span_the_points_up_to_one_mib(tmp_path):
+    """10100 held-out points: ``error`` (10100 x 13 x 8 B > 1 MiB) is halved along the points,
+    the others stay one chunk; the cells' estimates still follow the grid."""
+    arr = _arrays()
+    take = np.arange(10_100) % 3
+    for name in ("points", "kind", "cell", "status", "solve_time", "error"):
+        arr[f"heldout/{name}"] = arr[f"heldout/{name}"][take]
+    path = write.write_library(tmp_path / "lib.h5", _library(arr))
+    with h5py.File(path, "r") as f:
+        assert f["heldout/error"].chunks == (5050, 13)
+        assert f["heldout/points"].chunks == (10_100, 2)
+        assert f["heldout/cell"].chunks == (10_100, 2)
+        assert f["heldout/kind"].chunks == (10_100,)
+        assert f["heldout/cell_error"].chunks == (1, 2, 13)
+        assert same(f["heldout/error"][()], arr["heldout/error"])
+
+
+def test_axes_and_time_are_one_chunk_however_long():
+    """``_fill`` on an in-memory file, ``time/s`` replaced by 140000 samples (1.12 MB)."""
+    lib = _library()
+    data = write._datasets(lib)
+    data["time/s"] = np.linspace(0.0, 1.0, 140_000)
+    manifest = {k: sha(v) for k, v in data.items()}
+    with h5py.File("fill.h5", "w", driver="core", backing_store=False) as f:
+        write._fill(f, lib, data, manifest)
+        assert f["time/s"].chunks == (140_000,)
+        assert f["axes/a"].chunks == (3,) and f["axes/b"].chunks == (3,)
+        assert f["time/s"].attrs["sha256"] == sha(np.linspace(0.0, 1.0, 140_000))
+
+
 def test_dataset_attributes_written_out(written):
     path, _, _ = written
     with h5py.File(path, "r") as f:
@@ -455,8 +488,8 @@ def test_chunks_span_the_last_grid_axis_up_to_one_mib(shape, itemsize, nd, chunk
     assert write._chunks(shape, itemsize, nd) == chunks
 
 
-def test_git_revision_of_a_scratch_repository(tmp_path, monkeypatch):
-    repo = tmp_path / "repo"
+def _scratch_repo(repo: Path) -> str:
+    """A git repository at ``repo`` with ``f.txt`` committed; its HEAD."""
     repo.mkdir()
     ident = ["-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
     assert _git("init", "-q", cwd=repo).returncode == 0
@@ -465,6 +498,12 @@ def test_git_revision_of_a_scratch_repository(tmp_path, monkeypatch):
     assert _git(*ident, "commit", "-q", "-m", "c", cwd=repo).returncode == 0
     head = _git("rev-parse", "HEAD", cwd=repo).stdout.strip()
     assert re.fullmatch("[0-9a-f]{40}", head)
+    return head
+
+
+def test_git_revision_of_a_scratch_repository(tmp_path, monkeypatch):
+    repo = tmp_path / "repo"
+    head = _scratch_repo(repo)
     monkeypatch.setenv("GIT_DIR", str(repo / ".git"))
     monkeypatch.setenv("GIT_WORK_TREE", str(repo))
     assert write._git_revision() == head
@@ -476,6 +515,51 @@ def test_git_revision_of_a_scratch_repository(tmp_path, monkeypatch):
     assert write._git_revision() == "unknown"
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))  # no git at all
     assert write._git_revision() == "unknown"
+
+
+def test_git_revision_is_the_source_trees_from_another_repository(tmp_path, monkeypatch):
+    """Run from inside a scratch repository, clean and then dirty: still the source tree's."""
+    monkeypatch.delenv("GIT_DIR", raising=False)
+    monkeypatch.delenv("GIT_WORK_TREE", raising=False)
+    here = Path(write.__file__).resolve().parent
+    rev = _git("rev-parse", "HEAD", cwd=here)
+    dirty = _git("status", "--porcelain", "--untracked-files=no", cwd=here).stdout.strip()
+    expected = (
+        rev.stdout.strip() + ("-dirty" if dirty else "") if rev.returncode == 0 else "unknown"
+    )
+    repo = tmp_path / "repo"
+    assert _scratch_repo(repo) not in expected
+    monkeypatch.chdir(repo)
+    assert write._git_revision() == expected
+    (repo / "f.txt").write_text("two\n")
+    assert _git("status", "--porcelain", "--untracked-files=no", cwd=repo).stdout.strip()
+    assert write._git_revision() == expected
+
+
+@pytest.mark.parametrize("hung", ["rev-parse", "status"])
+def test_git_revision_of_a_hung_git_is_unknown(monkeypatch, hung):
+    """``git <hung>`` hangs (simulated: its run times out if given a timeout, and without one
+    would never return); the other call answers as a clean repository would."""
+
+    def run(cmd, **kw):
+        assert cmd[0] == "git"
+        if cmd[1] == hung:
+            assert kw.get("timeout") is not None, f"git {hung} without a timeout"
+            raise subprocess.TimeoutExpired(cmd, kw["timeout"])
+        return subprocess.CompletedProcess(cmd, 0, stdout="ab" * 20 + "\n", stderr="")
+
+    monkeypatch.setattr(subprocess, "run", run)
+    assert write._git_revision() == "unknown"
+
+
+def test_package_version_is_the_installed_distributions(tmp_path, monkeypatch):
+    """A distribution ``hopper-trajlib`` 9.9.9 first on sys.path (not the source's 0.1.0)."""
+    info = tmp_path / "hopper_trajlib-9.9.9.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: hopper-trajlib\nVersion: 9.9.9\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert importlib.metadata.version("hopper-trajlib") == "9.9.9"
+    assert write._package_version() == "9.9.9"
 
 
 def test_provenance_names_the_environment():
