@@ -536,6 +536,26 @@ def test_git_revision_is_the_source_trees_from_another_repository(tmp_path, monk
     assert write._git_revision() == expected
 
 
+def test_git_revision_of_a_changed_path_that_is_not_utf8(tmp_path, monkeypatch):
+    """With core.quotePath false ``git status`` prints the raw bytes of the path; decoding them
+    as text raised UnicodeDecodeError (not an OSError), which made the writer crash."""
+    repo = tmp_path / "repo"
+    _scratch_repo(repo)
+    ident = ["-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false"]
+    name = os.fsdecode(b"g\xff.txt")
+    (repo / name).write_text("one\n")
+    _git("add", name, cwd=repo)
+    assert _git(*ident, "commit", "-q", "-m", "g", cwd=repo).returncode == 0
+    assert _git("config", "core.quotePath", "false", cwd=repo).returncode == 0
+    head = _git("rev-parse", "HEAD", cwd=repo).stdout.strip()
+    (repo / name).write_text("two\n")
+    status = subprocess.run(["git", "status", "--porcelain"], cwd=repo, capture_output=True)
+    assert status.stdout == b" M g\xff.txt\n"
+    monkeypatch.setenv("GIT_DIR", str(repo / ".git"))
+    monkeypatch.setenv("GIT_WORK_TREE", str(repo))
+    assert write._git_revision() == head + "-dirty"
+
+
 @pytest.mark.parametrize("hung", ["rev-parse", "status"])
 def test_git_revision_of_a_hung_git_is_unknown(monkeypatch, hung):
     """``git <hung>`` hangs (simulated: its run times out if given a timeout, and without one

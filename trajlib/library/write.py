@@ -69,11 +69,12 @@ def _git_revision() -> str:
             timeout=5,
             check=True,
         ).stdout.strip()
+        # Bytes, not text: only whether it is empty matters, and with core.quotePath false
+        # git prints changed paths raw, which need not decode.
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
             cwd=here,
             capture_output=True,
-            text=True,
             timeout=5,
         ).stdout.strip()
         return rev + ("-dirty" if dirty else "")
