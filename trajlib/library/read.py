@@ -155,7 +155,6 @@ def _read_open(f: h5py.File, verify: bool) -> StanceLibrary:
         raise LibraryCorruptError(
             "SHA-256 of the attributes does not match the manifest; the file is damaged."
         )
-    manifest.pop(ATTRS_KEY, None)
     names = json.loads(_attr(f, "axis_names"))
     axes = []
     for name in names:
