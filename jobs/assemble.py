@@ -25,12 +25,13 @@ from trajlib import (
     TrajlibError,
     default_rho_t,
     entry_trajectory,
+    solve_constrained,
     solve_stance,
 )
 
 from .grid import GridSpec
 from .shards import GRID, ShardTask, heldout_points
-from .solve import empty_result
+from .solve import constrained_options, empty_result
 
 __all__ = [
     "assemble_grid",
@@ -175,7 +176,8 @@ class FreshPointCheck:
     Attributes
     ----------
     tested : int
-        Points whose direct solve converged in a cell the library answers.
+        Points whose direct solve converged in a cell the library answers (for a
+        constrained library, the constrained solve, as in the build).
     covered : int
         Of those, points where every channel's error is within the cell's estimate.
     skipped : int
@@ -200,7 +202,9 @@ def check_fresh_points(
     """Solve ``n`` fresh uniformly random points directly and compare with the lookup.
 
     An independent check of the held-out estimate: the points come from
-    ``numpy.random.default_rng(seed)``, not from the build's held-out seed. ``spec`` may
+    ``numpy.random.default_rng(seed)``, not from the build's held-out seed. Each point is
+    solved as the build solves an entry (:func:`jobs.solve.solve_shard`): with the path
+    limits if ``spec.constrained``, warm-started from the free optimum. ``spec`` may
     list its axes in another order than ``lib`` (as :func:`jobs.grid.parse_spec` of the
     stored, key-sorted ``grid_spec`` does).
     """
@@ -225,11 +229,15 @@ def check_fresh_points(
             skipped += 1
             continue
         sol = solve_stance(problem, spec.solver)
-        if not (sol.success and look.cell_ok[tuple(cell[0])] and np.all(np.isfinite(est))):
+        plan, duration, ok = sol.trajectory, sol.duration, sol.success
+        if ok and spec.constrained:  # a constrained library holds the constrained plans
+            c = solve_constrained(problem, constrained_options(spec), warm_start=sol)
+            plan, duration, ok = c.trajectory, c.duration, c.success
+        if not (ok and look.cell_ok[tuple(cell[0])] and np.all(np.isfinite(est))):
             skipped += 1
             continue
-        flat, psi = samples_of(sol.trajectory, s, problem.dpsi0)
-        direct = entry_trajectory(s, flat, psi, sol.duration, lib.params, problem.dpsi0)
+        flat, psi = samples_of(plan, s, problem.dpsi0)
+        direct = entry_trajectory(s, flat, psi, duration, lib.params, problem.dpsi0)
         err = channel_errors(look.trajectories(x)[0], direct, s)
         ratios.append(float(np.max(err / est)))
         covered += bool(np.all(err <= est))

@@ -36,7 +36,7 @@ from trajlib import (
 from .grid import GridSpec
 from .shards import ShardTask
 
-__all__ = ["solve_shard", "samples_of", "empty_result"]
+__all__ = ["solve_shard", "samples_of", "empty_result", "constrained_options"]
 
 
 def empty_result(n: int, n_samples: int) -> dict[str, np.ndarray]:
@@ -75,14 +75,18 @@ def _message(text: str) -> bytes:
     return str(text).encode("ascii", "replace")[:MESSAGE_BYTES]
 
 
+def constrained_options(spec: GridSpec) -> ConstrainedOptions:
+    """Options of a constrained entry's solve: the spec's time limit, its solver for the seed."""
+    return ConstrainedOptions(time_limit=spec.solver.time_limit, warm=spec.solver)
+
+
 def _constrain(spec: GridSpec, problem, sol, out: dict, i: int):
     """The constrained plan of a converged unconstrained solve; records its outcome.
 
     Returns (status, message, trajectory, duration, cost): the constrained plan where it
     converged, else a failed status (infeasible or failed) with the solver's message.
     """
-    options = ConstrainedOptions(time_limit=spec.solver.time_limit, warm=spec.solver)
-    c = solve_constrained(problem, options, warm_start=sol)
+    c = solve_constrained(problem, constrained_options(spec), warm_start=sol)
     out["active_mask"][i] = c.active_mask
     if c.success:
         out["constrained"][i] = CONSTRAINED_CODES["converged"]

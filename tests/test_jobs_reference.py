@@ -16,7 +16,9 @@ What is checked against what:
 - ``jobs.assemble.check_fresh_points``: the fresh points drawn from
   ``default_rng(seed)`` over the box written out, with the default seed 12345; an error
   exactly at its estimate (covered) and one ulp above it (not); the skipped points (no valid
-  problem, a failed solve, a failed cell) counted one each.
+  problem, a failed solve, a failed cell) counted one each; a constrained library's fresh
+  point solved with the path limits, as the build solves its entries (tests/data's 1.2.0
+  file, at a point where friction binds).
 - ``jobs.solve``: the boundary values of the stored samples against the contact kinematics
   (l = l0, γ = ±γ_td, l̇ = dl, l γ̇ = −(ẋ cos γ + ẏ sin γ), ẏ at liftoff from the apex) and
   ψ − ψ̇0·T·s = 0, dψ/ds − ψ̇0·T = 0 at touchdown; the non-finite-samples path; a constrained
@@ -63,7 +65,7 @@ from jobs.assemble import (
     check_fresh_points,
     heldout_check,
 )
-from jobs.grid import load_spec
+from jobs.grid import load_spec, parse_spec
 from jobs.options import OptionError, check_out_path, check_scheduler_address, check_workers
 from jobs.shards import GRID, HELDOUT, ShardTask, heldout_points, plan_grid, plan_heldout
 from jobs.solve import _message, empty_result, samples_of, solve_shard
@@ -77,15 +79,19 @@ from trajlib import (
     METHOD_CODES,
     RECORD_FIELDS,
     SEED_CODES,
+    ConstrainedOptions,
     SolveStatus,
     StanceLookup,
     default_rho_t,
     entry_trajectory,
     feasibility,
+    solve_constrained,
     solve_stance,
 )
+from trajlib.library import read_library
 
 TINY = Path(__file__).parent / "data" / "tiny.toml"
+LIB_12 = Path(__file__).parent / "data" / "stance-library-1.2.0.h5"  # tiny, constrained
 OK = SolveStatus.CONVERGED
 CH = {c: i for i, c in enumerate(ERROR_CHANNELS)}
 LO = np.array([0.07, 0.35, -2.5])  # tiny.toml's box: gamma, dx, dl
@@ -464,6 +470,33 @@ def test_fresh_points_in_a_failed_cell_are_skipped(odd, odd_library):
     lib = replace(odd_library, heldout=replace(odd_library.heldout, cell_error=ce))
     chk = check_fresh_points(odd, lib, 5, seed=4)
     assert (chk.tested, chk.skipped) == (in_0, 5 - in_0) and chk.ratios.shape == (in_0,)
+
+
+def test_fresh_points_of_a_constrained_library_are_solved_with_its_limits():
+    # tests/data's 1.2.0 library is tiny.toml solved with the path limits at mu = 0.5. The
+    # fresh point of seed 316, (0.1099, 0.3554, -2.4037), lies by the corners where friction
+    # binds and its free optimum slips: the lookup is 3.5 x its estimate off the free
+    # optimum, but within it of the constrained plan, which is what the library holds.
+    lib = read_library(LIB_12)
+    spec = parse_spec(lib.grid_spec)
+    assert spec.constrained and lib.records["constrained"].tolist() == [[[1] * 2] * 2] * 3
+    x = LO + (HI - LO) * np.random.default_rng(316).random((1, 3))
+    assert x[0, 0] > 0.109 and x[0, 1] < 0.356 and x[0, 2] > -2.404
+    order = [lib.axis_names.index(n) for n in spec.axis_names]
+    problem = spec.problem(x[0][order])
+    free = solve_stance(problem, spec.solver)
+    plan = solve_constrained(
+        problem, ConstrainedOptions(time_limit=10.0, warm=spec.solver), warm_start=free
+    )
+    assert plan.success and plan.active_mask & 1 << CONSTRAINT_NAMES.index("friction")
+    flat, psi = samples_of(plan.trajectory, lib.s, 0.0)
+    direct = entry_trajectory(lib.s, flat, psi, plan.duration, lib.params)
+    look = StanceLookup(lib)
+    err = channel_errors(look.trajectories(x)[0], direct, lib.s)
+    est = np.array(list(look.error_estimate(x)[0].values()))
+    chk = check_fresh_points(spec, lib, 1, seed=316)
+    assert (chk.tested, chk.covered, chk.skipped) == (1, 1, 0)
+    assert chk.ratios[0] == pytest.approx(np.max(err / est), rel=1e-6) and chk.ratios[0] < 1
 
 
 def test_fresh_point_refusal_in_full(odd, odd_library):
