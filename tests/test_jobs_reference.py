@@ -89,6 +89,7 @@ from trajlib import (
     solve_stance,
 )
 from trajlib.library import read_library
+from trajlib.planning import constrained
 
 TINY = Path(__file__).parent / "data" / "tiny.toml"
 LIB_12 = Path(__file__).parent / "data" / "stance-library-1.2.0.h5"  # tiny, constrained
@@ -607,13 +608,16 @@ def test_non_finite_samples_are_a_recorded_failure(odd, monkeypatch, bad):
 
 
 def test_a_constrained_solve_past_its_time_limit_failed():
-    # the free optimum at this corner slips at mu = 0.5; IPOPT needs far more than 0.2 s
-    spec = load_spec(TINY, ["problem.constrained=true", "params.mu=0.5", "solver.time_limit=0.2"])
+    # The free optimum at this corner slips at mu = 0.5 (about 0.03 s); the constrained solve
+    # first builds its transcription (about 0.35 s here, cached by time limit), so it cannot
+    # be done in 0.1 s.
+    constrained._transcription.cache_clear()
+    spec = load_spec(TINY, ["problem.constrained=true", "params.mu=0.5", "solver.time_limit=0.1"])
     task = ShardTask(GRID, 0, np.array([9, 4]), np.array([[0.11, 0.35, -2.4], RAISES]))
     r = solve_shard(spec, task)
     assert r["status"].tolist() == [SolveStatus.CONSTRAINED_FAILED, SolveStatus.ERROR]
     assert r["constrained"].tolist() == [CONSTRAINED_CODES["failed"], 0] == [3, 0]
-    assert r["message"][0].startswith(b"time limit of 0.2 s passed")
+    assert r["message"][0].startswith(b"time limit of 0.1 s passed")
     assert np.all(np.isnan(r["flat"])) and np.all(np.isnan(r["cost"]))
     assert r["feasible"].tolist() == [0, 0] and r["binding_mask"].tolist() == [0, 0]
     assert r["active_mask"][1] == 0
@@ -853,11 +857,16 @@ def test_dask_keys_retries_scatter_and_shard_keys(monkeypatch):
     ) as cluster:
         address = cluster.scheduler_address
         gen = ex.map_unordered(_keyed, [1, 2], scheduler=address, shared=10, key=lambda i: f"k-{i}")
-        got = [next(gen)]
-        assert _get_global_client() is None  # the job's client is nobody's default
-        [shared] = [t for k, t in cluster.scheduler.tasks.items() if str(k).startswith("int-")]
-        assert len(shared.who_has) == 2  # scattered to every worker at once
-        got += list(gen)
+        try:  # (closed before any assertion: a client left open hangs the cluster's close)
+            got = [next(gen)]
+            default = _get_global_client()
+            shared = [t for k, t in cluster.scheduler.tasks.items() if str(k).startswith("int-")]
+            holders = [len(t.who_has) for t in shared]
+            got += list(gen)
+        finally:
+            gen.close()
+        assert default is None  # the job's client is nobody's default
+        assert holders == [2]  # the shared argument, scattered to every worker at once
         assert sorted(got) == [(1, (9, "k-1")), (2, (8, "k-2"))]
         assert _ATTEMPTS == {1: 1, 2: 2}  # the failed task was resubmitted once
         # without a key each task is its own, even for equal items
