@@ -1381,3 +1381,38 @@ def test_attitude_problems_go_to_solve_bvp(params, asym, monkeypatch):
     assert sol.message == CONVERGED_BVP
     # the free end is the unconstrained optimum: the closed form again
     assert sol.cost == pytest.approx(_J(asym, T, pr.weights), rel=1e-6)
+
+
+def test_warm_start_without_attitude_states_is_padded_for_an_attitude_problem(params, asym):
+    T, dpsi0 = 0.25, 0.2
+    warm = solve_stance(StanceProblem(asym, params, T=T))  # 12 states, 17 collocation nodes
+    assert warm.success and warm.mesh[1].shape == (12, 17)
+    end = _psi_of_quintic(asym, T, params, dpsi0, [T])[:, 0]
+    pr = StanceProblem(asym, params, T=T, attitude=AttitudeTarget(*end), dpsi0=dpsi0)
+    s = np.array([0.0, 0.3, 1.0])
+    g = bvp._mesh_guess(warm.mesh, pr)(s)
+    assert g.shape == (16, 3)  # the attitude rows are added, as zeros
+    np.testing.assert_array_equal(g[12:], 0.0)
+    assert _relZ(g[:12], _ref_Z(asym, T, pr.weights, s)) < 1e-8
+
+
+def test_continuation_in_an_effort_weight_below_one(params, asym, monkeypatch):
+    spy = _Spy(bvp._solve_once, fail=lambda i, *a: i == 0)
+    monkeypatch.setattr(bvp, "_solve_once", spy)
+    pr = StanceProblem(asym, params, tl.StanceCost(rho_u=0.5), T=0.25)
+    sol = solve_stance(pr)
+    assert [_solve_once_args(c)[0].cost.rho_u for c in spy.calls] == [0.5, 0.05, 0.5]
+    assert sol.success and sol.seed == "homotopy"
+
+
+def test_failed_attitude_step_is_reported_as_the_continuation(params, asym, monkeypatch):
+    T, dpsi0 = 0.25, 0.2
+    end = _psi_of_quintic(asym, T, params, dpsi0, [T])[:, 0]
+    spy = _Spy(bvp._solve_once, fail=lambda i, *a: i in (0, 2))
+    monkeypatch.setattr(bvp, "_solve_once", spy)
+    goal = end + np.array([0.001, -0.01])
+    pr = StanceProblem(asym, params, T=T, attitude=AttitudeTarget(*goal), dpsi0=dpsi0)
+    sol = solve_stance(pr, SolverOptions(method="solve_bvp"))
+    assert len(spy.calls) == 3
+    assert sol.status == SolveStatus.BC_TOLERANCE and sol.message == "forced failure"
+    assert sol.seed == "homotopy" and sol.method == "solve_bvp"
