@@ -1527,6 +1527,13 @@ def test_validator_default_tolerance_is_the_solver_tol(tmp_path):
     assert validate.validate_library(path, min_converged=0.5).ok
 
 
+def test_validator_without_a_solver_section_checks_no_residual(tmp_path):
+    """A grid spec with no `solver` table gives no default tolerance: residuals pass."""
+    path = write.write_library(tmp_path / "lib.h5", _library(grid_spec={}))
+    rep = validate.validate_library(path, min_converged=0.5)
+    assert rep.ok and rep.summary["worst_residual"] == pytest.approx(7e-7, rel=1e-12)
+
+
 def test_validator_without_heldout(variants):
     rep = validate.validate_library(variants["none"], min_converged=0.5)
     assert rep.problems == ("no held-out accuracy check in the file.",)
@@ -1582,6 +1589,7 @@ def test_validator_reports_unreadable_and_refused_files(tmp_path):
     )
     other = _raw(tmp_path / "other.h5", schema_version="3.0.0")
     rep = validate.validate_library(other)
+    assert rep.path == str(other)
     assert rep.readable is True and rep.summary == {} and len(rep.problems) == 1
     assert rep.problems[0].startswith("SchemaVersionError: `schema_version` '3.0.0' is not")
     inc = _raw(tmp_path / "inc.h5", complete=np.int8(0))
