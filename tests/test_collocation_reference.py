@@ -893,3 +893,35 @@ def test_online_solve_refuses_more_than_one_point_and_an_invalid_problem(look, p
     with pytest.raises(ParameterError) as info:
         look.solve([0.09, math.nan, -2.5])
     assert info.value.field == "points"
+
+
+def test_residual_of_a_non_solution_is_the_formula_written_out():
+    """On samples that solve nothing, rows of unlike size: each row against its own scale."""
+    N, T = 8, 1.7
+    s = (1 - np.cos(np.pi * np.arange(N + 1) / N)) / 2  # the nodes, increasing
+    Z = np.stack([np.sin(3 * s) + 0.1, 50.0 * s**3 - 4.0 * s])
+
+    def rhs(Z):
+        return np.stack([Z[1] * Z[0], -1e3 * Z[0] ** 2])
+
+    assert col._residual(Z, T, rhs, N) == pytest.approx(_residual_ref(Z, T, rhs), rel=1e-12)
+    # steepest at s = 0: the first midpoint θ = π/(2N) holds the largest residual
+    Z = np.stack([np.exp(-30.0 * s), s])
+    still = lambda Z: np.zeros_like(Z)  # noqa: E731
+    got = col._residual(Z, T, still, N)
+    assert got == pytest.approx(_residual_ref(Z, T, still), rel=1e-12) and got > 1.0
+
+
+def test_each_degree_logs_its_residual_and_newton_iterations(caplog):
+    import logging
+    import re
+
+    with caplog.at_level(logging.DEBUG, logger="trajlib.planning.collocation"):
+        r = _bratu(degrees=(6, 12), tol=1e-8)
+    msgs = [x.getMessage() for x in caplog.records if x.name == "trajlib.planning.collocation"]
+    pattern = r"degree (\d+): residual (\d\.\d{3}e[-+]\d{2}) after (\d+) Newton iterations"
+    found = [re.fullmatch(pattern, m) for m in msgs]
+    assert len(found) == 2 and all(found)
+    assert [int(m[1]) for m in found] == [6, 12]
+    assert found[1][2] == f"{r.residual:.3e}" and float(found[0][2]) > 1e-8
+    assert sum(int(m[3]) for m in found) == r.niter
