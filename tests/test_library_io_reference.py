@@ -1656,6 +1656,26 @@ def test_pid_alive():
     assert publish._pid_alive(9_999_999_999) is True  # not a real pid: kept, not an error
 
 
+def test_pid_alive_sends_no_signal():
+    """The existence test is signal 0: a live child that SIGHUP would end outlives it."""
+    import sys
+
+    code = (
+        "import signal, time; signal.signal(signal.SIGHUP, signal.SIG_DFL); "
+        "print(flush=True); time.sleep(30)"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+    try:
+        child.stdout.readline()  # its SIGHUP handler is in place
+        assert publish._pid_alive(child.pid) is True
+        with pytest.raises(subprocess.TimeoutExpired):
+            child.wait(timeout=0.3)
+    finally:
+        child.kill()
+        child.wait()
+        child.stdout.close()
+
+
 def test_fsync_dir(tmp_path, monkeypatch):
     seen = []
     real = os.fsync
@@ -1717,18 +1737,27 @@ def test_stale_temporaries_swept_by_name_and_pid(tmp_path, caplog):
 
 
 def test_stale_temporary_that_cannot_be_removed_is_skipped(tmp_path, caplog):
+    """Each one that cannot be removed is logged with its error; the sweep goes on past it
+    (four of each, so that whatever the directory's order, one blocked comes before one
+    removable with probability 1 - 1/70)."""
     target = tmp_path / "lib.h5"
-    blocked = tmp_path / f".lib.h5.tmp-{_dead_pid()}-0123abcd"
-    blocked.mkdir()  # unlink fails: a directory
-    other = tmp_path / f".lib.h5.tmp-{_dead_pid()}-89abcdef"
-    other.write_bytes(b"x")
+    blocked, other = [], []
+    for i in range(4):
+        b = tmp_path / f".lib.h5.tmp-{_dead_pid()}-0123abc{i}"
+        b.mkdir()  # unlink fails: a directory
+        blocked.append(b)
+        o = tmp_path / f".lib.h5.tmp-{_dead_pid()}-89abcde{i}"
+        o.write_bytes(b"x")
+        other.append(o)
     with caplog.at_level("INFO", logger="trajlib.library.publish"):
-        assert publish.remove_stale_temporaries(target) == [other]
-    assert blocked.is_dir() and not other.exists()
+        assert sorted(publish.remove_stale_temporaries(target)) == sorted(other)
+    assert all(b.is_dir() for b in blocked) and not any(o.exists() for o in other)
     messages = [(r.levelname, r.getMessage()) for r in caplog.records]
-    assert messages[0][0] == "WARNING"
-    assert messages[0][1].startswith(f"cannot remove stale temporary {blocked}: ")
-    assert messages[1:] == [("INFO", f"removed 1 stale temporary file(s) of {target}")]
+    assert sorted(messages[:4]) == sorted(
+        ("WARNING", f"cannot remove stale temporary {b}: [Errno 21] Is a directory: '{b}'")
+        for b in blocked
+    )
+    assert messages[4:] == [("INFO", f"removed 4 stale temporary file(s) of {target}")]
 
 
 def test_sweep_that_cannot_list_the_directory_is_skipped(tmp_path, monkeypatch, caplog):
