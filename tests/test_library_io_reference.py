@@ -1839,6 +1839,19 @@ def test_atomic_publish_failure_leaves_the_old_file_and_no_temporary(tmp_path, e
     assert publish.remove_stale_temporaries(target) == temps
 
 
+def test_atomic_publish_failure_before_the_temporary_exists_raises_the_failure(tmp_path):
+    """A write that fails before creating the temporary: its own error, no other."""
+    error = RuntimeError("no space before the first byte")
+
+    def fail(tmp):
+        raise error
+
+    with pytest.raises(RuntimeError) as info:
+        publish.atomic_publish(tmp_path / "out.bin", fail)
+    assert info.value is error and info.value.__context__ is None
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_atomic_publish_needs_the_temporary_written(tmp_path):
     with pytest.raises(FileNotFoundError):
         publish.atomic_publish(tmp_path / "out.bin", lambda tmp: None)
