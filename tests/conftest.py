@@ -3,6 +3,7 @@
 import os
 
 import pytest
+from references import ODD_HOPPER
 
 import trajlib as tl
 
@@ -12,11 +13,9 @@ def params():
     return tl.HopperParams()
 
 
-# Every parameter away from 1 and off the defaults: at m = I_b = 1 a division by the mass
-# or the inertia and a multiplication by it give the same number, so they test nothing.
+# ODD_HOPPER (tests/references.py): every parameter away from 1 and off the defaults.
 # (Built in the fixture, not at import: mutmut checks its set-up by failing every trajlib
 # call, and a conftest that cannot be imported stops the whole run.)
-ODD_HOPPER = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
 
 
 @pytest.fixture(scope="session", params=["default", "odd"])

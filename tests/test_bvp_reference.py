@@ -29,7 +29,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from references import quintic
+from references import ODD_HOPPER, quintic
 from scipy.integrate import quad, simpson, solve_ivp
 from scipy.optimize import brentq, minimize_scalar
 
@@ -243,7 +243,7 @@ def _refused(exc, build, field, value, reason):
 @pytest.fixture(scope="module")
 def odd():
     """No unit parameters, so that a division and a multiplication differ."""
-    return tl.HopperParams(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+    return tl.HopperParams(**ODD_HOPPER)
 
 
 @pytest.fixture(scope="module")

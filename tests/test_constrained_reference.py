@@ -32,7 +32,7 @@ from dataclasses import FrozenInstanceError, replace
 
 import numpy as np
 import pytest
-from references import quintic
+from references import ODD_HOPPER, quintic
 from scipy.integrate import quad
 from scipy.optimize import minimize_scalar
 
@@ -65,7 +65,7 @@ FAMILIES = (
     "leg_extension",
     "duration",
 )
-ODD = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+ODD = ODD_HOPPER
 OPT8 = dict(degrees=(N8,))
 
 

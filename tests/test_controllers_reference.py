@@ -31,10 +31,10 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from references import quintic
+from references import ODD_HOPPER, quintic
 
 DATA = Path(__file__).parent / "data"
-ODD = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+ODD = ODD_HOPPER
 STANCE_CH = ("F_act", "tau", "l", "dl", "gamma", "dgamma", "psi", "dpsi")
 FLIGHT_CH = ("gamma", "dgamma", "tau")
 TOL = 1e-12

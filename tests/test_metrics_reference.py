@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from references import ODD_HOPPER
 
 from trajlib.model.errors import ParameterError
 from trajlib.model.params import GaitTarget, HopperParams
@@ -51,7 +52,7 @@ from trajlib.sim.record import RECORD_SCHEMA_VERSION, SimRecord, record_channels
 from trajlib.sim.simulate import InitialState, SimConfig
 
 H = 2.0**-6  # s, the step of the hand-made records: k·H is an exact float
-ODD = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+ODD = ODD_HOPPER
 P = HopperParams(**ODD)
 FLIGHT, STANCE = 1, 2  # descent and loading phase codes
 

@@ -39,6 +39,7 @@ from dataclasses import asdict
 
 import numpy as np
 import pytest
+from references import NOISE_SIGMA, ODD_HOPPER
 
 from trajlib.model.errors import ParameterError
 from trajlib.model.params import GaitTarget, HopperParams
@@ -85,7 +86,7 @@ from trajlib.sim.simulate import (
     simulate,
 )
 
-ODD = dict(m=1.7, k=260.0, c=1.4, l0=0.52, I_b=0.6, J_leg=0.13, g=9.7)
+ODD = ODD_HOPPER
 # dyadic numbers: every product below is an exact float (boundaries to the last bit)
 DYADIC = dict(m=1.0, k=256.0, c=0.0, l0=0.5, l_min=0.25, g=8.0, mu=0.5)
 DT2 = 2.0**-10  # s: k·DT2 is an exact float
@@ -1341,17 +1342,7 @@ def test_the_default_start_follows_the_gait_and_the_plant(p):
 
 # --- noise ------------------------------------------------------------------------------------
 
-NOISE_DEFAULTS = {
-    "position": 1e-4,
-    "velocity": 1e-2,
-    "length": 1e-4,
-    "length_rate": 1e-2,
-    "angle": 1e-4,
-    "rate": 1e-2,
-    "force": 1e-2,
-    "torque": 1e-3,
-    "process_interval": 1e-3,
-}
+NOISE_DEFAULTS = NOISE_SIGMA | {"process_interval": 1e-3}
 SIGMA_FIELDS = [k for k in NOISE_DEFAULTS if k != "process_interval"]
 
 

@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from references import NOISE_SIGMA
 
 import trajlib as tl
 from jobs import study
@@ -105,16 +106,7 @@ LIBRARY_COLUMNS = [
 ]
 EXTRAS_KEYS = ["tau_jumps_td", "tau_jumps_lo", "times_td", "times_lo", "library_log"]
 LOG_KEYS = ["source", "cause", "source_time", "point", "liftoff_shift"]
-SIGMA_PER_LEVEL = {  # NoiseModel's documented σ at level 1
-    "position": 1e-4,
-    "velocity": 1e-2,
-    "length": 1e-4,
-    "length_rate": 1e-2,
-    "angle": 1e-4,
-    "rate": 1e-2,
-    "force": 1e-2,
-    "torque": 1e-3,
-}
+SIGMA_PER_LEVEL = NOISE_SIGMA  # NoiseModel's documented σ at level 1
 
 
 # --- hand-made runs -----------------------------------------------------------------------
