@@ -80,9 +80,8 @@ def _mutant_names(module: str) -> list[str]:
     mod = importlib.import_module(module)
     names = []
     for key, value in vars(mod).items():
-        if key.startswith("mutants_") or key.endswith("_mutants"):
-            if isinstance(value, dict):
-                names += [n for n in value if n != "_mutmut_orig"]
+        if key.startswith("mutants_") and isinstance(value, dict):  # mutmut's dicts
+            names += [n for n in value if n != "_mutmut_orig"]
     return sorted(set(names), key=lambda n: (n.partition("__mutmut_")[0], _number(n)))
 
 
